@@ -2,7 +2,7 @@
 
 Run: .venv/bin/python bench/bench_can.py [--seconds 10] [--where all|virtual|vcan]
 
-Two set-ups, both with the real nodes (plant_emulator.node and hil.nodes.controller):
+Two set-ups, both with the real nodes (hil.nodes.plant and hil.nodes.controller):
   virtual  in-process over python-can's 'virtual' bus: emulator and controller in two threads
            of one process (python-can's virtual bus does not cross processes; they share the GIL)
   vcan     over SocketCAN vcan0, 'hil emulate' and 'hil control' as two OS processes (SCHED_FIFO
@@ -53,7 +53,8 @@ def _virtual_pair(mode: str, steps: int, overrides: list[str]) -> tuple[dict[str
     from hil.nodes import controller as cn
     from hil.nodes.common import RunMode, default_timeout_ns
     from hil.transport import BusSpec, open_bus
-    from plant_emulator import node as pn
+    from hil.drives import SafetyParams
+    from hil.nodes import plant as pn
     from plant_emulator.emulation import Emulation
 
     sc = load_scenario("part-a", overrides)
@@ -64,10 +65,10 @@ def _virtual_pair(mode: str, steps: int, overrides: list[str]) -> tuple[dict[str
     eb, cb = open_bus(BusSpec("virtual", channel)), open_bus(BusSpec("virtual", channel))
     ctl = make_controller(sc)
     ep = pn.EmulatorParams(rm, period_ns, None if rm is RunMode.REALTIME else steps,
-                           pn.PlantNodeParams(timeout))
+                           SafetyParams(timeout))
     cp = cn.ControllerParams(rm, sc.period_s, steps, timeout)
     out: dict[str, Any] = {}
-    from hil.nodes.common import StopFlag
+    from hil.signals import StopFlag
     stop = StopFlag()
 
     def emulator() -> None:
@@ -117,7 +118,8 @@ def bench_vcan(seconds: float) -> None:
         print("\n== SocketCAN vcan0: not on this kernel; re-running this part inside the "
               "User-Mode-Linux guest (hil/guest/vcan-guest) ==", flush=True)
         script = ROOT / "hil" / "guest" / "vcan-guest"
-        prio = ["nice", "-n", "-10"] if os.geteuid() == 0 else []
+        from hil.guest import priority_prefix
+        prio = priority_prefix()
         rc = subprocess.run([*prio, "bash", str(script), "--", sys.executable, __file__,
                              "--where", "vcan", "--seconds", str(seconds)], cwd=ROOT).returncode
         if rc:

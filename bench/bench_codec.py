@@ -22,7 +22,7 @@ from hil.protocol.codec import (
     Node,
     NodeState,
     Sensor,
-    Status,
+    Heartbeat,
     Truth,
     decode,
     encode,
@@ -53,8 +53,8 @@ def main() -> None:
     frames: dict[str, Frame] = {
         "SENSOR": Sensor(0.5235987, 1234, 5),
         "COMMAND": Command(-12.3456, Mode.RUN, 1234, 5),
-        "PLANT_STATUS": Status(Node.PLANT, NodeState.RUNNING, Fault.NONE, 3, 5),
-        "CONTROLLER_STATUS": Status(Node.CONTROLLER, NodeState.RUNNING, Fault.NONE, 3, 5),
+        "PLANT_STATUS": Heartbeat(Node.PLANT, NodeState.RUNNING, Fault.NONE, 3, 5),
+        "CONTROLLER_STATUS": Heartbeat(Node.CONTROLLER, NodeState.RUNNING, Fault.NONE, 3, 5),
         "PLANT_TRUTH": Truth(0.5235987, -1.25, 5),
     }
     gc.disable()

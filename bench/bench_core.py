@@ -2,8 +2,11 @@
 
     .venv/bin/python bench/bench_core.py [--repeats N]
 
-Numbers come from this machine at the time of the run; it is shared and noisy, so read
-medians, and compare figures measured side by side in one run.
+Absolute figures differ about 4x between the machines this project runs on, so each is also
+given as a ratio to a reference measured side by side in the same run: ``sum(range(1000))``
+(pure-Python speed of this machine at this moment), and the 1 ms control period.  The goals
+(median step <= 25 us, a 20 s run in <= 1 s) are checked as stated; a miss is printed and
+the exit status is 1.
 """
 
 from __future__ import annotations
@@ -48,21 +51,56 @@ def lockstep_wall(runs: int) -> list[float]:
     return walls
 
 
-def main() -> None:
+def reference_us(repeats: int) -> float:
+    """Median time of sum(range(1000)) [us]: this machine's pure-Python speed, right now."""
+    clock = time.perf_counter_ns
+    out = np.empty(repeats)
+    r = range(1000)
+    gc.disable()
+    for k in range(repeats):
+        t0 = clock()
+        sum(r)
+        out[k] = clock() - t0
+    gc.enable()
+    return float(np.median(out)) / 1e3
+
+
+STEP_GOAL_US, RUN_GOAL_S = 25.0, 1.0
+
+
+def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=20000, help="controller steps to time")
     ap.add_argument("--runs", type=int, default=5, help="20 s lockstep runs to time")
     args = ap.parse_args()
+    ref = reference_us(max(1000, args.repeats // 4))
+    print(f"reference: sum(range(1000)) median {ref:.2f} us on this machine now")
+    ok = True
+    medians = {}
     for name, what in (("paper-structure", "paper structure, f: 5 rules/8 wavelets, g: 5/5"),
                        ("default", "shipped trained model, f: 4/4, g: 3/9")):
         us = step_times(args.repeats, name)
+        med = float(np.median(us))
+        medians[name] = med
+        met = med <= STEP_GOAL_US
+        ok &= met
         print(f"AFWNC step, {what}, {len(us)} steps:")
-        print(f"  median {np.median(us):.2f} us   p99 {np.percentile(us, 99):.2f} us   max {us.max():.1f} us"
-              f"   (goal: median <= 25 us)")
+        print(f"  median {med:.2f} us   p99 {np.percentile(us, 99):.2f} us   max {us.max():.1f} us"
+              f"   = {med / ref:.2f} x reference, {100 * med / 1000:.1f} % of the 1 ms period"
+              f"   (goal: median <= {STEP_GOAL_US:g} us: {'met' if met else 'MISSED'})")
+    print(f"  ratio shipped / paper structure: {medians['default'] / medians['paper-structure']:.2f}")
     walls = lockstep_wall(args.runs)
+    med = statistics.median(walls)
+    met = med <= RUN_GOAL_S
+    ok &= met
     print(f"20 s lockstep run at 1 kHz (20000 cycles, plant RK4 + codec), {len(walls)} runs:")
-    print(f"  median {statistics.median(walls):.3f} s   min {min(walls):.3f} s   (goal: <= 1 s)")
+    print(f"  median {med:.3f} s   min {min(walls):.3f} s   = {20 / med:.0f} x real time, "
+          f"{med / 20000 * 1e6 / medians['default']:.2f} x the step per cycle"
+          f"   (goal: <= {RUN_GOAL_S:g} s: {'met' if met else 'MISSED'})")
+    if not ok:
+        print("bench_core: a goal was MISSED on this machine (see above)")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -190,7 +190,10 @@ def main() -> int:
         print(f"  bytes per cycle: sim {b['sim']:.0f} / {b['simb']:.0f} B, CAN-run-like {b['can']:.0f} B (goal <= 150 B)")
         print(f"  {minutes:g}-minute log -> .rrd: {wall:.1f} s, peak RSS {rss:.0f} MiB "
               f"(goal <= 60 s, < 1024 MiB for 60 minutes)")
-        ok = s["cycle_median_us"] <= 5 and wall <= 60 and rss < 1024
+        ok = (s["cycle_median_us"] <= 5 and s["frame_median_us"] <= 5 and max(b.values()) <= 150
+              and wall <= 60 and rss < 1024)
+        if not ok:
+            print("bench_logs: a goal was MISSED on this machine (see above)")
         return 0 if ok else 1
     finally:
         if tmpd is not None:

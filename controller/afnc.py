@@ -47,7 +47,14 @@ offline to sampled plant data): repeatedly the grid point with the largest f err
 farther than k_d from every centre gets a rule (width overlap * distance, the first
 first_width), consequents by least squares, until no point has error > k_e or is far enough.
 
-Differences from ref. [27], on purpose: premises are fixed once created (no premise
+Published start (form = "published"): the GFNN of [27] starts with no rules and the first
+observation creates the first rule; here that rule sits at z(x_hat(0)) with width first_width,
+its f consequents 0 and its g consequents (g0_rough, 0, 0) (the certainty-equivalence law needs
+g_hat > 0 from the first sample), and the network grows online from there; no model file enters.
+
+Differences from ref. [27] in both forms: [27] learns the inverse dynamics (the network gives
+the control directly); here it models the forward dynamics f + g u and the control is the
+certainty-equivalence law (11).  Also, on purpose: premises are fixed once created (no premise
 back-propagation) and there is no pruning; the issue asks for RLS consequents and the
 certainty-equivalence structure so that all three controllers share one observer and law.
 
@@ -74,18 +81,21 @@ from scipy.linalg.blas import dger
 from controller.fwn import evaluate
 from controller.model_file import Model
 from controller.observer import (
+    BaselineForm,
     CommonParams,
     bounded,
     check_common,
     check_positive,
+    ObserverDesign,
     design_for,
     dot,
+    initial_estimate,
     least_squares,
     project_floor,
 )
 from controller.protocol import G_FLOOR, G_PROJECTED, NUMERICAL, SATURATED, THETA_BOUNDED, Diagnostics
 from controller.reference import Reference
-from hil.errors import ConfigError
+from controller.errors import ConfigError
 
 
 KIND = "afnc"
@@ -112,10 +122,12 @@ class AFNCParams(CommonParams):
     prior_grid_points: int = 25
     theta_f_bound: float = 1000.0
     theta_g_bound: float = 100.0
+    form: BaselineForm = BaselineForm.BENCH              # PUBLISHED: grown from no rules (docstring)
+    g0_rough: float = 1.0                                # PUBLISHED: g consequent of the first rule
 
     def __post_init__(self) -> None:
         check_common(self, KIND)
-        check_positive(self, KIND, ("error_threshold", "distance_threshold", "overlap", "first_width",
+        check_positive(self, KIND, ("g0_rough", "error_threshold", "distance_threshold", "overlap", "first_width",
                                     "p0_f", "p0_g", "identification_filter_rad_s", "theta_f_bound",
                                     "theta_g_bound"))
         if len(self.controller_poles) != 2:
@@ -267,16 +279,25 @@ class AFNC:
 
     name = KIND
 
-    def __init__(self, model: Model, params: AFNCParams, reference: Reference) -> None:
+    def __init__(self, model: Model, params: AFNCParams, reference: Reference,
+                 design: ObserverDesign | None = None) -> None:
+        """design: a ready observer design for these settings (a log's, for replay); else solved here."""
         if model.f.n_inputs != 2:
             raise ConfigError(f"controller.{KIND} needs a model with 2 inputs, got {model.f.n_inputs}")
         self.model, self.params, self.reference = model, params, reference
         self.period_s = params.period_s
         self.n = 2
-        self.obs = design_for(params)
+        self.obs = design_for(params, design)
         self.k = self.obs.k
         self.inv_scale = (1.0 / params.input_scale[0], 1.0 / params.input_scale[1])
-        self.centres0, self.widths0, self.theta0 = grow_prior(model, params)
+        self.published = params.form is BaselineForm.PUBLISHED
+        self.centres0: tuple[tuple[float, float], ...]
+        self.widths0: tuple[float, ...]
+        if self.published:   # the first rule is made at the first estimate (initial_state)
+            self.centres0, self.widths0 = (), (params.first_width,)
+            self.theta0 = np.array([0.0, 0.0, 0.0, params.g0_rough, 0.0, 0.0])
+        else:
+            self.centres0, self.widths0, self.theta0 = grow_prior(model, params)
         self.filter_a = math.exp(-params.identification_filter_rad_s * params.period_s)
         self.warmup_steps = math.ceil(WARMUP_TIME_CONSTANTS / (params.identification_filter_rad_s
                                                                * params.period_s))
@@ -293,13 +314,15 @@ class AFNC:
         return (x[0] * self.inv_scale[0], x[1] * self.inv_scale[1])
 
     def initial_state(self, y0_rad: float) -> AFNCState:
-        """x_hat = (y0, 0) as the AFWNC; filters at rest at y0 with the regressor at u = 0."""
-        xh = (y0_rad, 0.0)
+        """x_hat = (y0, 0) as the AFWNC (observer_start ZERO: 0); filters at rest at y0 with the regressor
+        at u = 0; the published start's first rule at z(x_hat)."""
+        xh = initial_estimate(self.params, y0_rad, 2)
         R = len(self.widths0)
-        zeta = _zeta(_phi(self._z(xh), self.centres0, self.widths0), self._z(xh))
+        centres = (self._z(xh),) if self.published else self.centres0
+        zeta = _zeta(_phi(self._z(xh), centres, self.widths0), self._z(xh))
         psi = zeta + [0.0] * len(zeta)
         cov = np.asfortranarray(np.diag([self.params.p0_f] * (3 * R) + [self.params.p0_g] * (3 * R)))
-        return AFNCState(xh, y0_rad, self.centres0, self.widths0, Frozen(self.theta0), Frozen(cov),
+        return AFNCState(xh, y0_rad, centres, self.widths0, Frozen(self.theta0), Frozen(cov),
                          y0_rad, y0_rad, Frozen(np.array(psi)), Frozen(np.array(psi)), tuple(psi), 0)
 
     def step(self, state: AFNCState, y_rad: float, t_s: float) -> tuple[AFNCState, float, Diagnostics]:

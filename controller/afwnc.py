@@ -42,12 +42,14 @@ from controller.observer import (
     ErrorSignal,
     check_common,
     check_positive,
+    ObserverDesign,
     design_for,
     dot,
+    initial_estimate,
 )
 from controller.protocol import G_FLOOR, NUMERICAL, SATURATED, Diagnostics
 from controller.reference import Reference
-from hil.errors import ConfigError
+from controller.errors import ConfigError
 
 __all__ = ["AFWNC", "AFWNCParams", "AFWNCState", "ErrorSignal"]
 
@@ -78,7 +80,9 @@ class AFWNC:
 
     name = "afwnc"
 
-    def __init__(self, model: Model, params: AFWNCParams, reference: Reference) -> None:
+    def __init__(self, model: Model, params: AFWNCParams, reference: Reference,
+                 design: ObserverDesign | None = None) -> None:
+        """design: a ready observer design for these settings (a log's, for replay); else solved here."""
         n = model.f.n_inputs
         if len(params.controller_poles) != n:
             raise ConfigError(f"controller_poles must have {n} entries for this model, "
@@ -89,7 +93,7 @@ class AFWNC:
         self.layout = Layout.of(model.f, model.g)
         self.nf = model.f.n_rules
         # the observer, gains and P shared with the baselines (controller/observer.py): (8), (11), (15)
-        self.obs = obs = design_for(params)
+        self.obs = obs = design_for(params, design)
         self.k = obs.k                      # k^T e = k_1 e_1 + ... + k_n e_n
         self.L = np.array(obs.L)[:, None]
         self.P = np.array(obs.P)
@@ -101,9 +105,9 @@ class AFWNC:
         return self.model.f.n_rules + self.model.g.n_rules
 
     def initial_state(self, y0_rad: float) -> AFWNCState:
-        """x_hat starts at (y0, 0, ...): the measured angle, at rest."""
+        """x_hat starts at (y0, 0, ...): the measured angle, at rest (observer_start ZERO: at 0)."""
         return AFWNCState(
-            x_hat=(y0_rad,) + (0.0,) * (self.n - 1),
+            x_hat=initial_estimate(self.params, y0_rad, self.n),
             theta_f=tuple(map(float, self.model.f.theta0())), theta_g=tuple(map(float, self.model.g.theta0())),
             y_filter=y0_rad)
 

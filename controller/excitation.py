@@ -32,7 +32,7 @@ u_n = the command sent; f_hat = g_hat = s = 0 and no adapted parameters.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,8 +40,7 @@ import numpy as np
 from controller.model_file import Model
 from controller.protocol import Diagnostics, Status
 from controller.reference import Reference
-from hil.errors import ConfigError
-from hil.protocol import quantise_force
+from controller.errors import ConfigError
 
 _MASK64 = (1 << 64) - 1
 
@@ -187,8 +186,12 @@ class ExcitationController:
 
     name = "excite"
 
-    def __init__(self, model: Model | None, params: ExciteParams, reference: Reference) -> None:
+    def __init__(self, model: Model | None, params: ExciteParams, reference: Reference,
+                 wire_force: Callable[[float], float] = float) -> None:
+        """wire_force: what the actuator's link does to a force (the runner passes the drive's
+        quantiser), so the logged u_n is the force the plant applies."""
         self.params = params
+        self.wire_force = wire_force
         self.period_s = params.period_s
         self.reference = reference
         self.filter_a = math.exp(-params.derivative_filter_rad_s * params.period_s)
@@ -226,7 +229,7 @@ class ExcitationController:
         if not math.isfinite(u):
             status |= Status.NUMERICAL
             u = 0.0
-        u = quantise_force(u)   # what the COMMAND frame carries: the logged u_n is the applied force
+        u = self.wire_force(u)   # what the set-point frame carries: the logged u_n is the applied force
         y_filter = y_rad + (state.y_filter - y_rad) * self.filter_a
         new = ExciteState(y_filter, state.seed, state.phases, state.chirp_phase)
         diag = Diagnostics(t_s, y_rad, yd, (y_rad, y_dot), 0.0, 0.0, u_b, u_e, u, 0.0, int(status), (), ())

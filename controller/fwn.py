@@ -24,9 +24,10 @@ from math import exp
 
 import numpy as np
 
-from hil.errors import ModelFileError
+from controller.errors import ModelFileError
 
 SHAPE_MAX = 5.0
+DILATION_MAX = 30  # |M|: 2^M and 2^(n M / 2) stay far inside the float range
 TINY = 1e-300  # floor for the rule-strength sum, so zeta stays finite far from every centre
 
 
@@ -59,6 +60,9 @@ class FWN:
                 raise ModelFileError(f"input_scale must hold {n} positive numbers, got {self.input_scale!r}")
         for i, r in enumerate(self.rules):
             where = f"rule {i}"
+            if isinstance(r.dilation, bool) or not isinstance(r.dilation, int) or abs(r.dilation) > DILATION_MAX:
+                raise ModelFileError(f"{where}: dilation must be an integer in [-{DILATION_MAX}, {DILATION_MAX}], "
+                                     f"got {r.dilation!r}")
             for name in ("center", "width", "shape"):
                 if len(getattr(r, name)) != n:
                     raise ModelFileError(f"{where}: {name} has {len(getattr(r, name))} entries, expected {n}")

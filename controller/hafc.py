@@ -46,6 +46,24 @@ offline to sampled plant data) on a grid of the operating region; theta_D starts
 least-squares fit to the regulation ideal control u*(x) = (-f_hat(x) - k^T x) / g_hat(x)
 computed from the same model (at x = -e for w = e_d).  No other plant knowledge enters.
 
+Published form (form = "published", Wang 1994 ch. 11 / Wang 1993 combined scheme, derived from
+V = e^T P_c e / 2 + alpha |phi_f|^2 / (2 gamma_f) + alpha |phi_g|^2 / (2 gamma_g) + (1 - alpha) g |phi_D|^2 / (2 gamma_d),
+e = e_d = x_d - x_hat, with e'' = -k^T e + alpha [(f_hat - f) + (g_hat - g) u_I] + (1 - alpha) g (u* - u_D)):
+
+    u_D      = theta_D^T xi(x_hat)                                   direct part on the state
+    theta_f' = -gamma_f alpha xi(x_hat) B^T P_c e                     indirect laws: tracking error,
+    theta_g' = -gamma_g alpha xi(x_hat) B^T P_c e u_I                 weighted by alpha
+    theta_D' =  gamma_d (1 - alpha) xi(x_hat) B^T P_c e
+    start:      theta_f = 0, theta_D = 0, theta_g = g0_rough (g_hat = g0_rough: the basis sums to 1),
+                the "from zero" start; no model file enters.
+
+Deviations that remain in the published form: no supervisory term u_s (Wang's bound-based
+u_s = I* sgn(e^T P_c b) [...] needs f^U, g_L; the H-infinity term u_a above is the robust part),
+and the state comes from the observer (8) shared with the AFWNC, not measured.  The bench form
+(the default, kept so that golden and replay runs stay bit-identical) differs further: the direct
+part takes e_d (direct_input), the indirect laws are driven by the observer error s and not
+weighted by alpha, theta_D' has no (1 - alpha), and all three start from the AFWNC's model file.
+
 Diagnostics: theta_f and theta_g hold the indirect models' vectors; theta_D is in the state.
 
 Tuning (the defaults): the same budget as the AFNC, 16 settings, scored by
@@ -74,17 +92,20 @@ from controller.model_file import Model
 from controller.observer import (
     adapt_f_g,
     CommonParams,
+    BaselineForm,
     bounded,
     check_common,
     check_positive,
+    ObserverDesign,
     design_for,
     dot,
+    initial_estimate,
     least_squares,
     tracking_lyapunov,
 )
 from controller.protocol import G_FLOOR, NUMERICAL, SATURATED, THETA_BOUNDED, Diagnostics
 from controller.reference import Reference
-from hil.errors import ConfigError
+from controller.errors import ConfigError
 
 
 KIND = "hafc"
@@ -111,10 +132,12 @@ class HAFCParams(CommonParams):
     theta_f_bound: float = 1000.0
     theta_g_bound: float = 100.0
     theta_d_bound: float = 1.0e6
+    form: BaselineForm = BaselineForm.BENCH              # PUBLISHED: Wang's laws and start (docstring)
+    g0_rough: float = 1.0                                # PUBLISHED: the constant g_hat it starts from
 
     def __post_init__(self) -> None:
         check_common(self, KIND)
-        check_positive(self, KIND, ("width_factor", "gamma_f", "gamma_g", "gamma_d", "theta_f_bound",
+        check_positive(self, KIND, ("g0_rough", "width_factor", "gamma_f", "gamma_g", "gamma_d", "theta_f_bound",
                                     "theta_g_bound", "theta_d_bound"))
         if not (math.isfinite(self.alpha) and 0.0 <= self.alpha <= 1.0):
             raise ConfigError(f"controller.{KIND}.alpha must be in [0, 1], got {self.alpha!r}")
@@ -210,28 +233,35 @@ class HAFC:
 
     name = KIND
 
-    def __init__(self, model: Model, params: HAFCParams, reference: Reference) -> None:
+    def __init__(self, model: Model, params: HAFCParams, reference: Reference,
+                 design: ObserverDesign | None = None) -> None:
+        """design: a ready observer design for these settings (a log's, for replay); else solved here."""
         if model.f.n_inputs != 2:
             raise ConfigError(f"controller.{KIND} needs a model with 2 inputs, got {model.f.n_inputs}")
         self.model, self.params, self.reference = model, params, reference
         self.period_s = params.period_s
         self.n = 2
-        self.obs = design_for(params)
+        self.obs = design_for(params, design)
         self.k = self.obs.k
         self.grid = FuzzyGrid.of(params)
-        self.direct_on_state = params.direct_input is DirectInput.STATE
+        self.published = params.form is BaselineForm.PUBLISHED
+        self.direct_on_state = self.published or params.direct_input is DirectInput.STATE
         Pc = tracking_lyapunov(params.controller_poles, params.q)
         self.bpc = tuple(float(v) for v in Pc[-1, :])   # B^T P_c
-        tf, tg, td = prior(model, params, self.grid, self.k)
-        self.theta0 = (tuple(map(float, tf)), tuple(map(float, tg)), tuple(map(float, td)))
+        if self.published:
+            nr = self.grid.n_rules
+            self.theta0 = ((0.0,) * nr, (float(params.g0_rough),) * nr, (0.0,) * nr)
+        else:
+            tf, tg, td = prior(model, params, self.grid, self.k)
+            self.theta0 = (tuple(map(float, tf)), tuple(map(float, tg)), tuple(map(float, td)))
 
     def adapted_parameters(self) -> int:
         return 3 * self.grid.n_rules
 
     def initial_state(self, y0_rad: float) -> HAFCState:
-        """x_hat starts at (y0, 0): the measured angle, at rest (as the AFWNC)."""
+        """x_hat starts at (y0, 0): the measured angle, at rest (as the AFWNC; observer_start ZERO: at 0)."""
         tf, tg, td = self.theta0
-        return HAFCState((y0_rad, 0.0), tf, tg, td, y0_rad)
+        return HAFCState(initial_estimate(self.params, y0_rad, 2), tf, tg, td, y0_rad)
 
     def step(self, state: HAFCState, y_rad: float, t_s: float) -> tuple[HAFCState, float, Diagnostics]:
         p = self.params
@@ -264,10 +294,14 @@ class HAFC:
 
         tf, tg, td = state.theta_f, state.theta_g, state.theta_d
         if p.adapt_when_saturated or not sat:
-            new_f, new_g, adapt_bits = adapt_f_g(tf, tg, xi, xi, s, u, dt, p.gamma_f, p.gamma_g,
+            ebp = self.bpc[0] * e_d[0] + self.bpc[1] * e_d[1]             # B^T P_c e_d
+            if self.published:   # Wang: -alpha B^T P_c e drives both indirect laws, theta_g's times u_I
+                drive, times, cd = -p.alpha * ebp, u_i, dt * p.gamma_d * (1.0 - p.alpha) * ebp
+            else:                # bench: the observer error s, times the force sent
+                drive, times, cd = s, u, dt * p.gamma_d * ebp
+            new_f, new_g, adapt_bits = adapt_f_g(tf, tg, xi, xi, drive, times, dt, p.gamma_f, p.gamma_g,
                                                  p.epsilon_g, p.theta_f_bound, p.theta_g_bound)
             status |= adapt_bits
-            cd = dt * p.gamma_d * (self.bpc[0] * e_d[0] + self.bpc[1] * e_d[1])
             new_d, hit_d = bounded([a + cd * b for a, b in zip(td, xi_d)], p.theta_d_bound)
             if hit_d:
                 status |= THETA_BOUNDED

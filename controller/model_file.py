@@ -25,8 +25,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from controller.fwn import FWN, Rule
-from hil.errors import ModelFileError
+from controller.errors import ModelFileError
+from controller.fwn import DILATION_MAX, FWN, Rule
 
 FORMAT = "hil-fwn-model"
 VERSION = 1
@@ -45,10 +45,16 @@ class Model:
 def _rule_from(d: Any, where: str) -> Rule:
     if not isinstance(d, dict):
         raise ModelFileError(f"{where} must be an object, got {type(d).__name__}")
+    dilation = d.get("dilation")
+    if isinstance(dilation, bool) or not isinstance(dilation, int) or abs(dilation) > DILATION_MAX:
+        raise ModelFileError(f"{where}.dilation must be an integer in [-{DILATION_MAX}, {DILATION_MAX}], "
+                             f"got {dilation!r}")
+    if not isinstance(d.get("wavelets"), list):
+        raise ModelFileError(f"{where}.wavelets must be a list, got {d.get('wavelets')!r:.60}")
     try:
         wavelets = d["wavelets"]
         return Rule(
-            dilation=int(d["dilation"]), center=tuple(map(float, d["center"])),
+            dilation=dilation, center=tuple(map(float, d["center"])),
             width=tuple(map(float, d["width"])), shape=tuple(map(float, d["shape"])),
             translations=tuple(tuple(map(float, w["translation"])) for w in wavelets),
             weights=tuple(float(w["weight"]) for w in wavelets), theta0=float(d.get("theta0", 1.0)),
@@ -81,7 +87,14 @@ def model_from_dict(doc: Any) -> Model:
     if not isinstance(nets, dict) or set(nets) != {"f", "g"}:
         raise ModelFileError("networks must hold exactly 'f' and 'g'")
     f, g = _net_from(nets["f"], "f"), _net_from(nets["g"], "g")
-    inputs = tuple(doc.get("inputs", ("x1_rad", "x2_rad_s")))
+    inputs = doc.get("inputs", ["x1_rad", "x2_rad_s"])
+    if not isinstance(inputs, list) or not all(isinstance(v, str) for v in inputs):
+        raise ModelFileError(f"inputs must be a list of input names, got {inputs!r:.60}")
+    inputs = tuple(inputs)
+    for key, kind in (("description", str), ("provenance", dict)):
+        if key in doc and not isinstance(doc[key], kind):
+            raise ModelFileError(f"{key} must be {'a string' if kind is str else 'an object'}, "
+                                 f"got {doc[key]!r:.60}")
     if f.n_inputs != len(inputs) or g.n_inputs != len(inputs):
         raise ModelFileError(f"networks must take {len(inputs)} inputs {inputs}, got f:{f.n_inputs} g:{g.n_inputs}")
     return Model(f, g, str(doc.get("description", "")), dict(doc.get("provenance", {})), inputs)
@@ -124,6 +137,9 @@ def load_model(path: str | Path | None = None) -> Model:
             where = str(path)
     except OSError as e:
         raise ModelFileError(f"cannot read model file {path}: {e.strerror}") from None
+    except UnicodeDecodeError as e:
+        raise ModelFileError(f"{path}: not a model file (not UTF-8 text: byte {e.object[e.start]:#04x} "
+                             f"at offset {e.start})") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as e:

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import Enum
 from operator import mul
 
@@ -31,12 +31,19 @@ import scipy.linalg
 
 from controller.protocol import G_PROJECTED, NUMERICAL, SATURATED, THETA_BOUNDED
 from controller.riccati import chain, companion_gain, solve_riccati
-from hil.errors import ConfigError
+from controller.errors import ConfigError
 
 
 class ErrorSignal(Enum):
     OUTPUT = "output"
     OUTPUT_DERIVATIVE = "output_derivative"
+
+
+class ObserverStart(Enum):
+    """x_hat(0): the measured angle at rest, (y0, 0, ...) = x(0) for a start at rest, or zero."""
+
+    MEASURED = "measured"
+    ZERO = "zero"
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,6 +63,10 @@ class ObserverDesign:
     error_signal: ErrorSignal
     derivative_filter_rad_s: float
     filter_a: float                       # exp(-w_f dt), the derivative filter's pole
+    controller_poles: tuple[float, ...]   # the settings it was designed from (with n, period_s, r, ...)
+    observer_poles: tuple[float, ...]
+    q: tuple[float, ...]
+    rho: float
 
     def next_estimate(self, x_hat: tuple[float, ...], v: float, y: float) -> tuple[float, ...]:
         """x_hat at the next sample from (8), exact for the linear part, v = f_hat + g_hat u + u_a."""
@@ -118,7 +129,71 @@ def design_observer(controller_poles: tuple[float, ...], observer_poles: tuple[f
         phi=tuple(tuple(float(v) for v in row) for row in E[:n, :n]),
         gamma_v=tuple(float(v) for v in E[:n, n]), gamma_y=tuple(float(v) for v in E[:n, n + 1]),
         r=r, error_signal=error_signal, derivative_filter_rad_s=derivative_filter_rad_s,
-        filter_a=math.exp(-derivative_filter_rad_s * dt))
+        filter_a=math.exp(-derivative_filter_rad_s * dt),
+        controller_poles=tuple(map(float, controller_poles)), observer_poles=tuple(map(float, observer_poles)),
+        q=tuple(map(float, q)), rho=rho)
+
+
+# The settings a design is made from: a given design serves a controller whose settings equal these.
+DESIGN_SETTINGS = ("controller_poles", "observer_poles", "q", "r", "rho", "period_s",
+                   "derivative_filter_rad_s", "error_signal")
+
+
+def _design_fields() -> tuple[str, ...]:
+    return tuple(f.name for f in fields(ObserverDesign))
+
+
+def design_to_dict(d: ObserverDesign) -> dict[str, object]:
+    """The design as a JSON-ready dict; floats survive JSON exactly (repr round-trips)."""
+    out: dict[str, object] = {}
+    for name in _design_fields():
+        v = getattr(d, name)
+        out[name] = v.value if isinstance(v, ErrorSignal) else v
+    return out
+
+
+def design_from_dict(doc: dict[str, object]) -> ObserverDesign:
+    """Inverse of design_to_dict; ConfigError names the field that is missing or malformed."""
+    def floats(v: object, name: str, depth: int) -> object:
+        if depth == 0:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ConfigError(f"observer design: {name} must be a number, got {v!r}")
+            return float(v)
+        if not isinstance(v, (list, tuple)):
+            raise ConfigError(f"observer design: {name} must be a list, got {v!r}")
+        return tuple(floats(x, f"{name}[{i}]", depth - 1) for i, x in enumerate(v))
+
+    depth = {"P": 2, "phi": 2, "k": 1, "L": 1, "bp": 1, "gamma_v": 1, "gamma_y": 1,
+             "controller_poles": 1, "observer_poles": 1, "q": 1}
+    kw: dict[str, object] = {}
+    for name in _design_fields():
+        if name not in doc:
+            raise ConfigError(f"observer design: field {name!r} is missing")
+        v = doc[name]
+        if name == "n":
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"observer design: n must be a positive integer, got {v!r}")
+            kw[name] = v
+        elif name == "error_signal":
+            try:
+                kw[name] = ErrorSignal(v)
+            except ValueError:
+                raise ConfigError(f"observer design: error_signal must be one of "
+                                  f"{[e.value for e in ErrorSignal]}, got {v!r}") from None
+        else:
+            kw[name] = floats(v, name, depth.get(name, 0))
+    return ObserverDesign(**kw)  # type: ignore[arg-type]
+
+
+def design_doc_of(controller: object) -> dict[str, object] | None:
+    """design_to_dict of a controller's observer design (``.obs``), None for a kind without one."""
+    obs = getattr(controller, "obs", None)
+    return design_to_dict(obs) if isinstance(obs, ObserverDesign) else None
+
+
+def design_differences(a: ObserverDesign, b: ObserverDesign) -> list[str]:
+    """Names of the fields in which two designs differ (bit for bit)."""
+    return [name for name in _design_fields() if getattr(a, name) != getattr(b, name)]
 
 
 def tracking_lyapunov(controller_poles: tuple[float, ...], q: tuple[float, ...]) -> np.ndarray:
@@ -217,6 +292,21 @@ class CommonParams:
     derivative_filter_rad_s: float = 200.0
     force_limit_n: float | None = None
     adapt_when_saturated: bool = False
+    observer_start: ObserverStart = ObserverStart.MEASURED
+
+
+class BaselineForm(Enum):
+    """How a baseline (HAFC, AFNC) is built: BENCH, this bench's original form, started from the AFWNC's
+    model file; PUBLISHED, its published form and start (the module docstrings say what differs)."""
+
+    BENCH = "bench"
+    PUBLISHED = "published"
+
+
+def initial_estimate(params: CommonParams, y0_rad: float, n: int) -> tuple[float, ...]:
+    """x_hat(0) of every controller: (y0, 0, ...) (MEASURED) or (0, ..., 0) (ZERO)."""
+    first = y0_rad if params.observer_start is ObserverStart.MEASURED else 0.0
+    return (first,) + (0.0,) * (n - 1)
 
 
 COMMON_POSITIVE = ("period_s", "r", "rho", "epsilon_g", "derivative_filter_rad_s")
@@ -252,7 +342,15 @@ def check_common(params: CommonParams, kind: str) -> None:
             f"2*rho^2={2 * params.rho ** 2:g} <= r: the Riccati-like equation (15) needs 2*rho^2 > r")
 
 
-def design_for(p: CommonParams) -> ObserverDesign:
-    """The ObserverDesign of a parameter dataclass that carries the common fields."""
+def design_for(p: CommonParams, given: ObserverDesign | None = None) -> ObserverDesign:
+    """The ObserverDesign of a parameter dataclass that carries the common fields.
+
+    ``given`` (e.g. the design a log was recorded with) is used instead of solving again when it
+    was made from the same settings: the Riccati solution and the matrix exponential come from
+    LAPACK/BLAS, whose last bits depend on the CPU, so a replay on another machine needs the
+    design the run had to be bit-identical.  A design for other settings is ignored.
+    """
+    if given is not None and all(getattr(given, name) == getattr(p, name) for name in DESIGN_SETTINGS):
+        return given
     return design_observer(p.controller_poles, p.observer_poles, p.q, p.r, p.rho,
                            p.period_s, p.derivative_filter_rad_s, p.error_signal)

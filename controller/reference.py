@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from hil.errors import ConfigError
+from controller.errors import ConfigError
 
 
 @dataclass(frozen=True, slots=True)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
-from hil.errors import ConfigError
+from controller.errors import ConfigError
 
 RESIDUAL_TOL = 1e-8  # relative to max(1, ||Q||)
 

@@ -14,7 +14,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,10 +23,6 @@ import numpy as np
 
 from hil.errors import HilError
 
-# The paper's Table 3 (Part A, x0 = [pi/6, 0]); its horizon and normalisation are not stated.
-PAPER_TABLE_3 = (("paper: proposed (AFWNC)", 0.0084, 0.0340),
-                 ("paper: HAFC", 0.0149, 0.0497),
-                 ("paper: AFNC", 0.0198, 0.0587))
 MULTICAST_BUS = "udp_multicast:239.74.163.2"   # only ever inside a private network namespace
 
 
@@ -81,9 +77,21 @@ def _stop(proc: subprocess.Popen[bytes], grace_s: float) -> int:
 def run_pair(scenario_argv: Sequence[str], case: int, mode: str, bus: str, workdir: Path, *,
              steps: int | None = None, rt_priority: int | None = None,
              emulator_args: Sequence[str] = (), controller_args: Sequence[str] = (),
-             timeout_s: float = 900.0, env: dict[str, str] | None = None) -> PairResult:
+             timeout_s: float = 900.0, env: dict[str, str] | None = None,
+             on_progress: Callable[[str], None] | None = None,
+             while_running: Callable[[subprocess.Popen[bytes], subprocess.Popen[bytes]], None]
+             | None = None) -> PairResult:
     """Emulator + controller for one case; both processes are waited for (or stopped).
-    rt_priority: SCHED_FIFO of the controller; the emulator gets 10 more (at most 99)."""
+    rt_priority: SCHED_FIFO of the controller; the emulator gets 10 more (at most 99).
+    on_progress: called with the controller's latest progress line (hil.progress) while it runs.
+    while_running: called with (emulator, controller) once both are started, before the pair is
+    waited for (a campaign applies its process faults to them there, by PID).
+
+    In real time the emulator runs until it is stopped (SIGTERM once the controller has
+    exited): its samples are counted from the first command and its clock is its own, so an
+    emulator that ran the same number of samples could end first and report its safe state
+    into the controller's last slots. Its trace then runs past the controller's end (the
+    plant in its safe state); ``steps`` of it are the controlled run."""
     workdir.mkdir(parents=True, exist_ok=True)
     tag = f"case{case}-{mode}"
     paths = {k: workdir / f"{tag}-{k}" for k in
@@ -95,13 +103,14 @@ def run_pair(scenario_argv: Sequence[str], case: int, mode: str, bus: str, workd
     common = ["--mode", mode, "--bus", bus]
     if steps is not None:
         common += ["--steps", str(steps)]
+    emu_steps = ["--steps", "0"] if mode == "realtime" else []   # after common: it wins
     emu_rt: list[str] = []
     ctl_rt: list[str] = []
     if rt_priority is not None:   # the plant (the actuator's side) above the controller
         ctl_rt = ["--rt-priority", str(rt_priority)]
         emu_rt = ["--rt-priority", str(min(rt_priority + 10, 99))]
     py = [sys.executable, "-m", "hil"]
-    emu_cmd = [*py, "emulate", *scenario_argv, "--case", str(case), *common, *emu_rt,
+    emu_cmd = [*py, "emulate", *scenario_argv, "--case", str(case), *common, *emu_steps, *emu_rt,
                "--start-timeout-s", "120", "--report", str(paths["emulator.json"]),
                "--trace", str(paths["emulator.npz"]), *emulator_args]
     ctl_cmd = [*py, "control", *scenario_argv, *common, *ctl_rt, "--start-timeout-s", "120",
@@ -117,8 +126,13 @@ def run_pair(scenario_argv: Sequence[str], case: int, mode: str, bus: str, workd
             _stop(emu, 0)
             raise
         try:
-            crc = _stop(ctl, timeout_s)
-            erc = _stop(emu, 10.0)
+            deadline = time.monotonic() + timeout_s
+            if while_running is not None:
+                while_running(emu, ctl)
+            if on_progress is not None:
+                _follow_progress(ctl, paths["controller.log"], deadline, on_progress)
+            crc = _stop(ctl, max(0.0, deadline - time.monotonic()))
+            erc = _stop(emu, 0.2 if mode == "realtime" else 10.0)
         except BaseException:
             _stop(ctl, 0)
             _stop(emu, 0)
@@ -129,6 +143,26 @@ def run_pair(scenario_argv: Sequence[str], case: int, mode: str, bus: str, workd
         _load_npz(paths["emulator.npz"]), _load_npz(paths["controller.npz"]), erc, crc,
         paths["emulator.log"].read_text(errors="replace"),
         paths["controller.log"].read_text(errors="replace"), wall)
+
+
+def _follow_progress(proc: subprocess.Popen, log: Path, deadline: float, on_progress: Callable[[str], None]) -> None:
+    """While proc runs: hand the newest complete progress line of its log to on_progress."""
+    from hil.progress import PREFIX
+
+    pos = 0
+    while proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.5)
+        try:
+            with open(log, "rb") as f:
+                f.seek(pos)
+                chunk = f.read()
+        except OSError:
+            continue
+        end = chunk.rfind(b"\n") + 1
+        pos += end
+        lines = [ln for ln in chunk[:end].decode(errors="replace").splitlines() if ln.startswith(PREFIX)]
+        if lines:
+            on_progress(lines[-1])
 
 
 def bit_identical(a: np.ndarray, b: np.ndarray) -> tuple[bool, int, int | None]:

@@ -2,6 +2,11 @@
 
 Each command module has HELP (one line), add_arguments(parser) and run(args) -> exit code.
 Errors of the bench (HilError) print one clear line and exit 2; nothing else calls sys.exit.
+
+Start-up stays fast: the command modules import nothing heavy at module level (numpy, scipy,
+python-can, cantools, rerun, ... are imported inside add_arguments / run), and only the
+command being run gets its arguments added, so `hil --help` and `hil --version` import none
+of them (tests/test_cli.py checks it; bench/bench_cli.py measures it).
 """
 
 from __future__ import annotations
@@ -13,10 +18,18 @@ import sys
 from hil import __version__
 from hil.errors import HilError
 
-COMMANDS = ("sim", "compare", "excite", "train", "emulate", "control", "log", "review", "replay", "demo")
+COMMANDS = ("sim", "compare", "sweep", "excite", "train", "emulate", "control", "actuator", "log",
+            "review", "replay", "demo", "jitter", "soak", "campaign")
 
 
-def parser() -> argparse.ArgumentParser:
+def _chosen(argv: list[str]) -> str | None:
+    """The command named in argv (the first argument that is not an option), if any."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser; with `command`, only that subcommand gets its options (the
+    others' option definitions, and what they import, are skipped; "" skips all)."""
     ap = argparse.ArgumentParser(
         prog="hil",
         description="Hardware-in-the-loop bench for the observer-based adaptive fuzzy wavelet "
@@ -28,13 +41,15 @@ def parser() -> argparse.ArgumentParser:
         mod = importlib.import_module(f"hil.commands.{name}")
         p = sub.add_parser(name, help=mod.HELP, description=mod.__doc__,
                            formatter_class=argparse.RawDescriptionHelpFormatter)
-        mod.add_arguments(p)
+        if command is None or name == command:
+            mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser(_chosen(argv) or "").parse_args(argv)
     try:
         return int(args._run(args))
     except HilError as e:
@@ -43,6 +58,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"hil {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:              # `hil log info x.mcap | head`: the reader left; no traceback
+        import os
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

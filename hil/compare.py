@@ -40,16 +40,14 @@ from controller.riccati import chain, companion_gain
 from hil.config import Scenario, load_scenario, make_controller
 from hil.errors import ConfigError, HilError
 from hil.lockstep import run_case
+from hil.paper import LABELS, PAPER_ORDER, PAPER_TABLE_3
+from offline_training.pipeline import REGION
 from plant_emulator.pendulum import PendulumParams, f_g
 
 KINDS = ("afwnc", "hafc", "afnc")
 SCENARIOS = ("part-a", "part-a-varying", "part-b", "fig-3")
 DEFAULT_FORCE_LIMIT_N = 50.0
-LABELS = {"afwnc": "AFWNC (proposed)", "hafc": "HAFC [18]", "afnc": "AFNC [27]"}
 COLOURS = {"afwnc": "tab:blue", "hafc": "tab:orange", "afnc": "tab:green"}
-# The paper's Table 3 (Part A, case 1, x0 = [pi/6, 0]); horizon and normalisation not stated.
-PAPER_TABLE_3 = {"afwnc": (0.0084, 0.0340), "hafc": (0.0149, 0.0497), "afnc": (0.0198, 0.0587)}
-PAPER_ORDER = ("afwnc", "hafc", "afnc")
 TUNING_NOTE = (
     "How the defaults were chosen (recorded when they were set, not re-run here): each baseline had "
     "the same budget, 16 settings in two stages, scored by J = mean over Part A, Part A with varying "
@@ -300,7 +298,7 @@ def designed_error_dynamics(poles: tuple[float, ...], x0: Sequence[float], perio
 def prior_model_error(controller: Controller, plant: PendulumParams = PendulumParams(),
                       points: int = 41) -> dict[str, float]:
     """RMS error of the controller's initial f_hat, g_hat against the true plant on the operating region."""
-    axes = [np.linspace(-1.0, 1.0, points), np.linspace(-10.0, 10.0, points)]
+    axes = [np.linspace(lo, hi, points) for lo, hi in REGION]
     X = np.array(np.meshgrid(*axes, indexing="ij")).reshape(2, -1).T
     true = np.array([f_g(a, b, 0.0, plant) for a, b in X])
     if isinstance(controller, AFWNC):

@@ -2,7 +2,8 @@
 
 A scenario holds: name, description, duration_s, period_s, and tables [plant], [sensor],
 [reference], [controller] (with kind, force_limit_n, model and one sub-table per
-controller kind), and [[cases]] with name and x0.  Every key is checked against the
+controller kind), [[cases]] with name and x0, and optional [[fault]] entries
+(hil/faults/spec.py).  Every key is checked against the
 dataclass it fills: an unknown key, a wrong type or a bad value is a ConfigError that
 names the key, raised before anything moves.
 """
@@ -10,12 +11,7 @@ names the key, raised before anything moves.
 from __future__ import annotations
 
 import copy
-import dataclasses
-import enum
-import math
 import tomllib
-import types
-import typing
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -26,9 +22,13 @@ from controller.afwnc import AFWNC, AFWNCParams
 from controller.excitation import ExcitationController, ExciteParams
 from controller.hafc import HAFC, HAFCParams
 from controller.model_file import Model, load_model
+from controller.observer import ObserverDesign
 from controller.protocol import Controller
 from controller.reference import Reference
+from controller.tables import convert, build
+from hil.drives import ActuatorConfig, check_available, link_of
 from hil.errors import ConfigError
+from hil.faults.spec import FaultSpec, parse_faults
 from plant_emulator.pendulum import PendulumParams
 from plant_emulator.sensor import SensorParams
 
@@ -66,81 +66,16 @@ class Scenario:
     controller: ControllerConfig
     cases: tuple[Case, ...]
     raw: dict[str, Any]    # the merged document, for logs and replay
+    actuator: ActuatorConfig = ActuatorConfig()
+    faults: tuple[FaultSpec, ...] = ()   # [[fault]] entries, validated
 
     @property
     def steps(self) -> int:
         return round(self.duration_s / self.period_s)
 
 
-def _type_name(tp: Any) -> str:
-    return getattr(tp, "__name__", str(tp))
-
-
-def _convert(value: Any, tp: Any, key: str) -> Any:
-    """value (from TOML) as type tp, or ConfigError naming key."""
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        members = [a for a in typing.get_args(tp) if a is not type(None)]
-        if value is None or (isinstance(value, str) and value.lower() == "none"):
-            if type(None) in typing.get_args(tp):
-                return None
-        return _convert(value, members[0], key)
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{key} must be a list, got {value!r}")
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(v, args[0], f"{key}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
-            raise ConfigError(f"{key} must have {len(args)} entries, got {len(value)}")
-        return tuple(_convert(v, a, f"{key}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
-    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
-        return build(tp, value, key)
-    if isinstance(tp, type) and issubclass(tp, enum.Enum):
-        try:
-            return tp(value)
-        except ValueError:
-            choices = ", ".join(repr(m.value) for m in tp)
-            raise ConfigError(f"{key} must be one of {choices}, got {value!r}") from None
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key} must be true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key} must be an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ConfigError(f"{key} must be a finite number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{key} must be a string, got {value!r}")
-        return value
-    raise ConfigError(f"{key}: unsupported type {_type_name(tp)}")  # pragma: no cover
-
-
-def build(cls: type, data: Any, prefix: str, **fixed: Any) -> Any:
-    """Fill dataclass cls from a TOML table; unknown keys and bad values name the key."""
-    if not isinstance(data, dict):
-        raise ConfigError(f"{prefix} must be a table, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - (names - set(fixed)))
-    if unknown:
-        raise ConfigError(f"unknown key {prefix}.{unknown[0]} (known: {', '.join(sorted(names - set(fixed)))})")
-    kwargs = {k: _convert(v, hints[k], f"{prefix}.{k}") for k, v in data.items() if k not in fixed}
-    kwargs.update(fixed)
-    try:
-        return cls(**kwargs)
-    except ConfigError as e:  # dataclasses name the bare field; add where it sits in the file
-        msg = str(e)
-        raise ConfigError(msg if msg.startswith(prefix + ".") else f"{prefix}.{msg}") from None
-
-
 TOP_KEYS = {"name", "description", "duration_s", "period_s", "plant", "sensor", "reference",
-            "controller", "cases"}
+            "controller", "cases", "actuator", "fault"}
 
 
 def parse_value(text: str) -> Any:
@@ -185,9 +120,14 @@ def read_document(name_or_path: str) -> dict[str, Any]:
             text, where = shipped.read_text(), f"scenario {name_or_path}"
         else:
             text, where = Path(name_or_path).read_text(), name_or_path
+    except IsADirectoryError:
+        raise ConfigError(f"scenario {name_or_path}: is a directory, not a TOML file") from None
     except OSError:
         raise ConfigError(f"no scenario named {name_or_path!r} (shipped: {', '.join(scenario_names())}) "
                           "and no such file") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{name_or_path}: not a scenario file (not UTF-8 text: byte {e.object[e.start]:#04x} "
+                          f"at offset {e.start})") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -198,8 +138,8 @@ def scenario_from_document(doc: dict[str, Any]) -> Scenario:
     unknown = sorted(set(doc) - TOP_KEYS)
     if unknown:
         raise ConfigError(f"unknown key {unknown[0]} (top-level keys: {', '.join(sorted(TOP_KEYS))})")
-    period_s = _convert(doc.get("period_s", 1e-3), float, "period_s")
-    duration_s = _convert(doc.get("duration_s", 20.0), float, "duration_s")
+    period_s = convert(doc.get("period_s", 1e-3), float, "period_s")
+    duration_s = convert(doc.get("duration_s", 20.0), float, "duration_s")
     if not period_s > 0:
         raise ConfigError(f"period_s must be > 0, got {period_s!r}")
     if not duration_s >= period_s:
@@ -207,13 +147,15 @@ def scenario_from_document(doc: dict[str, Any]) -> Scenario:
     plant = build(PendulumParams, doc.get("plant", {}), "plant")
     sensor = build(SensorParams, doc.get("sensor", {}), "sensor")
     reference = build(Reference, doc.get("reference", {}), "reference")
+    actuator = build(ActuatorConfig, doc.get("actuator", {}), "actuator")
+    check_available(actuator)
 
     ctl = dict(doc.get("controller", {}))
     kind = ctl.pop("kind", "afwnc")
     if kind not in CONTROLLERS:
         raise ConfigError(f"controller.kind must be one of {', '.join(CONTROLLERS)}, got {kind!r}")
-    force_limit = _convert(ctl.pop("force_limit_n", None), float | None, "controller.force_limit_n")
-    model = _convert(ctl.pop("model", None), str | None, "controller.model")
+    force_limit = convert(ctl.pop("force_limit_n", None), float | None, "controller.force_limit_n")
+    model = convert(ctl.pop("model", None), str | None, "controller.model")
     tables = {k: ctl.pop(k) for k in list(ctl) if k in CONTROLLERS}
     if ctl:
         raise ConfigError(f"unknown key controller.{sorted(ctl)[0]} "
@@ -232,19 +174,29 @@ def scenario_from_document(doc: dict[str, Any]) -> Scenario:
         if len(c.x0) != 2:
             raise ConfigError(f"cases[{i}].x0 must be [x1_rad, x2_rad_s], got {list(c.x0)}")
     return Scenario(
-        name=_convert(doc.get("name", "unnamed"), str, "name"),
-        description=_convert(doc.get("description", ""), str, "description"),
+        name=convert(doc.get("name", "unnamed"), str, "name"),
+        description=convert(doc.get("description", ""), str, "description"),
         duration_s=duration_s, period_s=period_s, plant=plant, sensor=sensor, reference=reference,
-        controller=ControllerConfig(kind, params, model), cases=cases, raw=doc)
+        controller=ControllerConfig(kind, params, model), cases=cases, raw=doc, actuator=actuator,
+        faults=parse_faults(doc.get("fault"), "fault"))
 
 
 def load_scenario(name_or_path: str, overrides: list[str] | None = None) -> Scenario:
     return scenario_from_document(apply_overrides(read_document(name_or_path), overrides or []))
 
 
-def make_controller(scenario: Scenario, model: Model | None = None) -> Controller:
-    """The scenario's controller, with model (default: the scenario's model file, else the shipped one)."""
+def make_controller(scenario: Scenario, model: Model | None = None,
+                    design: ObserverDesign | None = None) -> Controller:
+    """The scenario's controller, with model (default: the scenario's model file, else the shipped one)
+    and, for the observer-based kinds, a given observer design (a log's; used when made for the
+    same settings, see controller.observer.design_for)."""
     cfg = scenario.controller
     if model is None:
         model = load_model(cfg.model)
-    return CONTROLLERS[cfg.kind][1](model, cfg.params, scenario.reference)
+    if cfg.kind == "excite":   # its logged u_n is the force the actuator's link delivers
+        return ExcitationController(model, cfg.params, scenario.reference,
+                                    link_of(scenario.actuator, scenario.sensor).command)
+    cls = CONTROLLERS[cfg.kind][1]
+    if design is None:
+        return cls(model, cfg.params, scenario.reference)
+    return cls(model, cfg.params, scenario.reference, design=design)

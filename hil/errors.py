@@ -1,16 +1,12 @@
-"""One error tree for the whole bench. Numerical trouble in the hot path is a value, not one of these."""
+"""One error tree for the whole bench. Numerical trouble in the hot path is a value, not one of these.
 
+The base (HilError, ConfigError, ModelFileError, LogError) lives in ``controller.errors`` so
+the pure packages can raise it without importing hil; the same classes are re-exported here.
+"""
 
-class HilError(Exception):
-    """Base of every error the bench raises on purpose."""
+from controller.errors import ConfigError, HilError, LogError, ModelFileError
 
-
-class ConfigError(HilError):
-    """A setting is missing, unknown or out of range; raised before anything moves."""
-
-
-class ModelFileError(ConfigError):
-    """A model file is unreadable, of an unknown version, or inconsistent."""
+__all__ = ["ConfigError", "HilError", "LogError", "ModelFileError", "ProtocolError", "TransportError"]
 
 
 class ProtocolError(HilError):
@@ -23,11 +19,3 @@ class ProtocolError(HilError):
 
 class TransportError(HilError):
     """The bus could not be opened or used."""
-
-
-class DeadlineMissed(HilError):
-    """A real-time deadline was missed where the policy says that is fatal."""
-
-
-class LogError(HilError):
-    """A log file is unreadable, truncated, or of an unknown schema version."""

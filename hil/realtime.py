@@ -135,6 +135,20 @@ def apply_rt(opts: RtOptions) -> list[str]:
     return done
 
 
+def leave_realtime() -> None:
+    """The calling thread only (Linux: pid 0 is the thread): SCHED_OTHER on every CPU the
+    process may use. For helper threads of a real-time process (the log writer, progress
+    reports): they inherit the loop's SCHED_FIFO priority and CPU, and would otherwise
+    compete with it at equal priority on its own CPU."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        cpus = os.cpu_count() or 1
+        os.sched_setaffinity(0, range(cpus))
+    except OSError:
+        pass   # not permitted: stay as inherited
+
+
 @contextmanager
 def quiet_gc() -> Iterator[None]:
     """Collect and freeze everything built during setup, and keep the collector off inside:

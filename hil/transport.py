@@ -15,6 +15,11 @@ What it adds to ``can.BusABC``, and nothing more:
 * ``recv`` with a timeout that drops extended-id, remote, error and FD frames before anyone
   decodes them (counted), and, for interfaces that loop a sender's frames back to itself
   (``udp_multicast``), the node's own frames.
+* CAN FD (``fd=True``, python-can's socketcan with ``fd=True``; moteus speaks it): every
+  frame is sent as a CAN FD frame with bit-rate switch (up to 64 bytes; the caller pads to
+  a valid FD length), FD frames are received with ``RxFrame.fd`` set. ``extended=True``
+  delivers 29-bit-id frames too. An id with bit 31 set (``CAN_EFF_FLAG``, SocketCAN's own
+  convention) is a 29-bit extended id, both ways; classic 11-bit ids are unchanged.
 * the rule that multicast never happens in the machine's own network namespace:
   ``udp_multicast`` is refused unless this process's namespace has no interface but
   loopback (``unshare -n``), so no multicast can leave it.
@@ -51,8 +56,12 @@ ECHOING_INTERFACES = frozenset({"udp_multicast"})
 SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 CAN_FRAME = struct.Struct("=IB3x8s")           # struct can_frame (classic CAN, 16 bytes)
+CANFD_FRAME = struct.Struct("=IBB2x64s")       # struct canfd_frame (id, len, flags, 64 bytes)
 CAN_HEADER = struct.Struct("=IB")
 CANFD_MTU = 72
+CANFD_BRS = 0x01                               # canfd_frame.flags: bit-rate switch
+CANFD_MAX_DLEN = 64
+CANFD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)   # the DLC codes' lengths
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
 TIMESPEC = struct.Struct("@ll")
 ANCILLARY_SIZE = socket.CMSG_SPACE(TIMESPEC.size)
@@ -135,14 +144,16 @@ def in_private_netns() -> bool:
 
 
 class RxFrame(NamedTuple):
-    """A received classic data frame. ``rx_ns``: the clock when recv() returned it;
+    """A received data frame. ``rx_ns``: the clock when recv() returned it;
     ``stamp_ns``: the bus's arrival timestamp on the monotonic clock (= rx_ns when the bus
-    gives none or the transport runs on a simulated clock)."""
+    gives none or the transport runs on a simulated clock); ``fd``: it came as a CAN FD
+    frame (only on a transport opened with ``fd=True``). A 29-bit id carries CAN_EFF_FLAG."""
 
     arbitration_id: int
     data: bytes
     rx_ns: int
     stamp_ns: int
+    fd: bool = False
 
 
 class TransportStats:
@@ -171,7 +182,9 @@ class FrameTransport(Protocol):
     """What the runners need: the CAN transport below, or a fake in tests."""
 
     name: str
-    stats: TransportStats
+
+    @property
+    def stats(self) -> TransportStats: ...
 
     def send(self, arbitration_id: int, data: bytes, deadline_ns: int | None = None) -> bool: ...
 
@@ -221,10 +234,12 @@ class CanTransport:
 
     def __init__(self, bus: can.BusABC, spec: BusSpec, *, clock: Clock = MONOTONIC,
                  echo_filter: bool = False, rcvbuf_bytes: int | None = None,
-                 fast_socketcan: bool = True) -> None:
+                 fast_socketcan: bool = True, fd: bool = False, extended: bool = False) -> None:
         self.bus = bus
         self.spec = spec
         self.name = str(spec)
+        self.fd = fd                    # send CAN FD frames, deliver received ones
+        self.extended = extended        # deliver 29-bit-id frames (id | CAN_EFF_FLAG)
         self.clock = clock
         self.stats = TransportStats()
         self._echo: Counter[tuple[int, bytes]] | None = Counter() if echo_filter else None
@@ -245,23 +260,32 @@ class CanTransport:
 
     def describe(self) -> str:
         extra = f", SO_RCVBUF {self.rcvbuf_bytes} B" if self.rcvbuf_bytes else ""
-        return f"{self.name}{extra}"
+        return f"{self.name}{', CAN FD' if self.fd else ''}{extra}"
 
     # ---------------------------------------------------------------- send
     def send(self, arbitration_id: int, data: bytes, deadline_ns: int | None = None) -> bool:
-        """Send one classic frame; retry busy-bus errors until deadline_ns (None: 2 ms from now;
-        0 or past: one attempt). -> True if sent, False if dropped (counted). Never raises for
-        a busy bus."""
+        """Send one frame (classic, or CAN FD on an fd transport); retry busy-bus errors until
+        deadline_ns (None: 2 ms from now; 0 or past: one attempt). -> True if sent, False if
+        dropped (counted). Never raises for a busy bus. A frame too long for the link (more than
+        8 bytes classic, more than 64 or not a valid FD length) is a caller's bug: ValueError."""
         stats = self.stats
         sock = self._sock
+        n = len(data)
+        if n > 8 and (not self.fd or n not in CANFD_LENGTHS):
+            raise ValueError(f"frame 0x{arbitration_id:X}: {n} data bytes "
+                             + ("is not a CAN FD length" if self.fd else
+                                "need a CAN FD transport (open_bus(..., fd=True))"))
         if sock is not None:
-            frame = CAN_FRAME.pack(arbitration_id, len(data), data)
+            frame = (CANFD_FRAME.pack(arbitration_id, n, CANFD_BRS, data) if self.fd
+                     else CAN_FRAME.pack(arbitration_id, n, data))
             dontwait = socket.MSG_DONTWAIT
 
             def attempt() -> None:
                 sock.send(frame, dontwait)
         else:
-            msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False,
+            ext = bool(arbitration_id & CAN_EFF_FLAG)
+            msg = can.Message(arbitration_id=arbitration_id & 0x1FFFFFFF, data=data,
+                              is_extended_id=ext, is_fd=self.fd, bitrate_switch=self.fd,
                               check=False)
             bus_send = self.bus.send
 
@@ -350,7 +374,9 @@ class CanTransport:
             except OSError as exc:
                 stats.rx_errors[_error_kind(exc)] += 1
                 return None
-            if len(cf) != CAN_FRAME.size:
+            size = len(cf)
+            is_fd = size == CANFD_MTU
+            if size != CAN_FRAME.size and not (is_fd and self.fd):
                 stats.rx_dropped["fd"] += 1
                 continue
             can_id, length = CAN_HEADER.unpack_from(cf)
@@ -360,10 +386,10 @@ class CanTransport:
             if can_id & CAN_RTR_FLAG:
                 stats.rx_dropped["remote"] += 1
                 continue
-            if can_id & CAN_EFF_FLAG:
+            if can_id & CAN_EFF_FLAG and not self.extended:
                 stats.rx_dropped["extended"] += 1
                 continue
-            data = cf[8:8 + min(length, 8)]
+            data = cf[8:8 + min(length, CANFD_MAX_DLEN if is_fd else 8)]
             if self._echo is not None and self._is_echo(can_id, data):
                 stats.rx_dropped["echo"] += 1
                 continue
@@ -376,7 +402,7 @@ class CanTransport:
                         t = sec * 1_000_000_000 + nsec - self._wall_offset_ns
                         if -1_000_000 <= now - t < 10_000_000_000:
                             stamp = t if t < now else now
-            return RxFrame(can_id, data, now, stamp)
+            return RxFrame(can_id, data, now, stamp, is_fd)
 
     def _accept(self, msg: can.Message, now: int) -> RxFrame | None:
         stats = self.stats
@@ -384,13 +410,14 @@ class CanTransport:
             stats.rx_dropped["error"] += 1
         elif msg.is_remote_frame:
             stats.rx_dropped["remote"] += 1
-        elif msg.is_extended_id:
+        elif msg.is_extended_id and not self.extended:
             stats.rx_dropped["extended"] += 1
-        elif msg.is_fd:
+        elif msg.is_fd and not self.fd:
             stats.rx_dropped["fd"] += 1
         else:
             data = bytes(msg.data)
-            if self._is_echo(msg.arbitration_id, data):
+            can_id = msg.arbitration_id | (CAN_EFF_FLAG if msg.is_extended_id else 0)
+            if self._is_echo(can_id, data):
                 stats.rx_dropped["echo"] += 1
                 return None
             stats.rx_frames += 1
@@ -401,11 +428,11 @@ class CanTransport:
                     stamp = now  # a bus whose timestamps are not wall-clock time
                 elif stamp > now:
                     stamp = now
-            return RxFrame(msg.arbitration_id, data, now, stamp)
+            return RxFrame(can_id, data, now, stamp, bool(msg.is_fd))
         return None
 
     def recv(self, timeout_s: float | None) -> RxFrame | None:
-        """The next classic data frame within timeout_s (None: wait forever, 0: poll)."""
+        """The next data frame within timeout_s (None: wait forever, 0: poll)."""
         clock = self.clock
         deadline = None if timeout_s is None else clock.now_ns() + int(max(timeout_s, 0.0) * 1e9)
         stats = self.stats
@@ -466,15 +493,24 @@ class CanTransport:
 
 
 def open_bus(spec: BusSpec, *, clock: Clock = MONOTONIC,
-             rcvbuf_bytes: int | None = DEFAULT_RCVBUF) -> CanTransport:
-    """Open ``spec`` with python-can; TransportError (with the reason) if it cannot be."""
+             rcvbuf_bytes: int | None = DEFAULT_RCVBUF, fd: bool = False,
+             extended: bool = False) -> CanTransport:
+    """Open ``spec`` with python-can; TransportError (with the reason) if it cannot be.
+    ``fd``: a CAN FD bus (socketcan ``fd=True``: the interface needs the CAN FD MTU, 72);
+    ``extended``: 29-bit ids are delivered too."""
     if spec.interface == "udp_multicast" and not in_private_netns():
         raise TransportError(
             f"refusing {spec}: multicast is only allowed inside a private network namespace "
             "(unshare -n, lo up, a 224.0.0.0/4 route on lo); 'hil demo' sets one up")
     kwargs: dict[str, Any] = {}
-    if spec.interface == "udp_multicast":
-        kwargs["fd"] = False
+    if spec.interface in ("udp_multicast", "socketcan"):
+        kwargs["fd"] = fd
+    if fd and spec.interface == "socketcan":
+        mtu = _mtu(spec.channel)
+        if mtu is not None and mtu < CANFD_MTU:
+            raise TransportError(f"cannot open bus {spec} for CAN FD: its MTU is {mtu}, CAN FD "
+                                 f"needs {CANFD_MTU} (ip link set {spec.channel} down; ip link "
+                                 f"set {spec.channel} mtu {CANFD_MTU} up)")
     try:
         bus = can.Bus(interface=spec.interface, channel=spec.channel, **kwargs)
     except Exception as exc:  # python-can raises many kinds (ImportError, OSError, CanError)
@@ -484,7 +520,16 @@ def open_bus(spec: BusSpec, *, clock: Clock = MONOTONIC,
         raise TransportError(f"cannot open bus {spec}: {exc}{hint}") from exc
     try:
         return CanTransport(bus, spec, clock=clock, echo_filter=spec.interface in ECHOING_INTERFACES,
-                            rcvbuf_bytes=rcvbuf_bytes)
+                            rcvbuf_bytes=rcvbuf_bytes, fd=fd, extended=extended)
     except BaseException:
         bus.shutdown()
         raise
+
+
+def _mtu(channel: str) -> int | None:
+    """The MTU of network interface ``channel`` (None when it cannot be read)."""
+    try:
+        with open(f"/sys/class/net/{channel}/mtu") as f:
+            return int(f.read().strip())
+    except (OSError, ValueError):
+        return None

@@ -154,11 +154,13 @@ def summarize(path: str | Path, *, recover: bool = False) -> dict[str, Any]:
         truncated_at = lf.truncated_at
         library = lf.library
         attachments = {k: len(v[1]) for k, v in lf.attachments.items()}
+        damage = list(lf.damage)
     size = os.path.getsize(path)
     n = cs.n
     out: dict[str, Any] = {
         "file": str(path), "bytes": size, "finalised": info.finalised,
         "truncated_at": None if info.finalised else truncated_at,
+        "damage": damage,            # what --recover skipped or rescanned (empty for an intact file)
         "schema": {"version": info.schema_version, "package": info.metadata.get("schema_package", ""),
                    "library": library},
         "run": {"source": info.source, "scenario": info.config_doc.get("name", ""),
@@ -171,6 +173,9 @@ def summarize(path: str | Path, *, recover: bool = False) -> dict[str, Any]:
         "recorder": {k: info.end.get(k) for k in ("dropped_cycles", "dropped_frames", "dropped_events",
                                                   "queue_high_water", "reason", "writer_error")} if info.end else None,
         "attachments": attachments,
+        "rates": {"cycles": "cycles per second of run time (t = cycle * period)",
+                  "channels": "messages per second of MCAP log time: the wall clock over CAN, run time in a "
+                              "simulation"},
     }
     counts = {schema.CYCLE_TOPIC: n, schema.FRAME_TOPIC: fs.n, schema.EVENT_TOPIC: len(events)}
     span: float | None = None
@@ -223,6 +228,8 @@ def format_info(d: dict[str, Any]) -> str:
     lines = []
     state = "finalised" if d["finalised"] else f"NOT FINALISED (cut at byte {d['truncated_at']}; read with --recover)"
     lines.append(f"file        {d['file']}  ({d['bytes'] / 1e6:.2f} MB, {state})")
+    for what in d["damage"]:
+        lines.append(f"DAMAGED     {what}")
     lines.append(f"schema      {d['schema']['package']} (log schema version {d['schema']['version']}), "
                  f"written by {d['schema']['library']}")
     dirty = {True: ", dirty", False: "", None: ""}[r["git_dirty"]]
@@ -232,22 +239,31 @@ def format_info(d: dict[str, Any]) -> str:
     lines.append(f"controller  {r['controller']}, period {r['period_s'] * 1e3:g} ms, "
                  f"theta_f {r['n_theta_f']}, theta_g {r['n_theta_g']}")
     c = d["cycles"]
+    t = d["timing"]
     if c["count"]:
         lines.append(f"cycles      {c['count']} (cycle {c['first']}..{c['last']}, "
-                     f"{'no gaps' if not c['gaps'] else str(c['gaps']) + ' GAPS'}), duration {c['duration_s']:.3f} s, "
-                     f"{c['rate_hz']:.1f} Hz")
+                     f"{'no gaps' if not c['gaps'] else str(c['gaps']) + ' GAPS'}), {c['duration_s']:.3f} s of run time "
+                     f"(t = cycle x period): {c['rate_hz']:.1f} Hz of run time")
         lines.append(f"size        {c['bytes_per_cycle']:.1f} B/cycle; {d['chunks']['count']} chunks "
                      f"({', '.join(d['chunks']['compression'])}, {d['chunks']['uncompressed_bytes'] / max(1, d['chunks']['compressed_bytes']):.1f}x)")
     else:
         lines.append("cycles      0")
-    lines.append("channels")
+    if c["count"] and t["present"]:
+        clock = (f"log time is the wall clock, {c['log_time_span_s']:.3f} s for this run: a lockstep run "
+                 f"goes as fast as the bus allows, so its rates differ from the cycle rate")
+    elif c["count"]:
+        clock = "a simulation has no clock: log time is run time"
+    else:
+        clock = ""
+    lines.append("channels    message counts; Hz = messages per second of log time")
+    if clock:
+        lines.append(f"            ({clock})")
     for ch in d["channels"]:
         rate = "" if ch["rate_hz"] is None or not ch["messages"] else f"{ch['rate_hz']:10.1f} Hz"
         lines.append(f"  {ch['topic']:<12} {ch['schema']:<22} {ch['messages']:>9}  {rate}")
     for f in d["frames_by_id"]:
         rate = "" if f["rate_hz"] is None else f"{f['rate_hz']:10.1f} Hz"
         lines.append(f"    0x{f['id']:03X} {f['name']:<18} {f['count']:>9}  rx {f['rx']}, tx {f['tx']} {rate}")
-    t = d["timing"]
     if t["present"]:
         lines.append("timing")
         lines.append(f"  lateness          {_fmt_stats(t['lateness'])}")
@@ -275,7 +291,7 @@ def format_info(d: dict[str, Any]) -> str:
     rec = d["recorder"]
     if rec:
         lines.append(f"recorder    dropped {rec['dropped_cycles']} cycles, {rec['dropped_frames']} frames, "
-                     f"{rec['dropped_events']} events; queue high water {rec['queue_high_water']}; "
+                     f"{rec['dropped_events']} events; queue high water {rec['queue_high_water'] or '-'}; "
                      f"stop: {rec['reason']}{'; WRITER ERROR ' + rec['writer_error'] if rec['writer_error'] else ''}")
     else:
         lines.append("recorder    no end record (not finalised)")

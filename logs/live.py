@@ -55,6 +55,7 @@ class LiveSink:
         self.url: str | None = None
         self._viewer: Any = None
         self._keep = keep_serving
+        self._reframe = False           # a file holds one blueprint (a second one hides the recording)
         bp = blueprint(has_timing=True if has_timing is None else has_timing)
         if isinstance(target, rr.RecordingStream):
             self.rec = target
@@ -71,12 +72,15 @@ class LiveSink:
                 self._viewer = Viewer(["--bind", "127.0.0.1", "--port", str(grpc_port)], detach=True)
                 _wait_port(grpc_port, self._viewer)
                 self.rec.connect_grpc(f"rerun+http://127.0.0.1:{grpc_port}/proxy", default_blueprint=bp)
+                self._reframe = True
             elif t == "serve":
                 from logs.review import serve_web
                 self._viewer, self.url = serve_web(None, web_port=web_port, grpc_port=grpc_port)
                 self.rec.connect_grpc(f"rerun+http://127.0.0.1:{grpc_port}/proxy", default_blueprint=bp)
+                self._reframe = True
             elif t.startswith(("rerun://", "rerun+http://", "rerun+https://")):
                 self.rec.connect_grpc(t, default_blueprint=bp)
+                self._reframe = True
             elif t.endswith(".rrd"):
                 Path(t).parent.mkdir(parents=True, exist_ok=True)
                 self.rec.save(t, default_blueprint=bp)
@@ -145,6 +149,8 @@ class LiveSink:
         self._stop.set()
         self._thread.join()
         try:
+            if self.sent and self._reframe:   # a viewer: re-frame it on what ran (transient, peaks)
+                self.rec.send_blueprint(self._view.blueprint(), make_active=True, make_default=True)
             self.rec.flush()
         except Exception:  # noqa: BLE001
             pass

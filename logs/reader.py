@@ -14,6 +14,12 @@ Strictness.  A file that was not finalised (the recorder was killed, the disk fi
 file was cut) raises LogError saying so and how many cycles are readable; pass
 ``recover=True`` (``--recover`` on the command line) to read every complete chunk.  A file
 that is not MCAP, not a hil log, or of a newer log schema version raises LogError too.
+
+Damage.  A chunk whose CRC or compression fails, a message index that points outside its
+chunk, or a record whose length runs past the end of the file raise LogError naming the byte
+offset.  With ``recover=True`` a bad chunk is skipped (the others are read), a bad index is
+replaced by a linear scan of its chunk, and the top-level scan resynchronises on the next
+chunk record; each is listed in ``LogFile.damage`` and reported once on stderr.
 """
 
 from __future__ import annotations
@@ -103,6 +109,7 @@ class _ChunkRef:
     data_pos: int                # file offset of the (compressed) records
     data_len: int
     index: dict[int, np.ndarray] = field(default_factory=dict)   # channel -> (n, 2) u64 (log_time, offset)
+    index_ok: bool = True        # False: a message index record of this chunk was malformed
 
 
 @dataclass(frozen=True)
@@ -122,6 +129,7 @@ class RunInfo(Mapping):
     path: str
     config_doc: dict[str, Any]        # the merged scenario document (Scenario.raw)
     model_doc: dict[str, Any]         # the model file (controller.model_file.model_to_dict)
+    design_doc: dict[str, Any] | None  # the observer design it ran with (None: not recorded)
     dbc_text: str                     # the bench.dbc the frames were encoded with
     hil_version: str
     git_revision: str
@@ -158,6 +166,8 @@ class LogFile:
         self.path = str(path)
         self.recover = recover
         p = Path(path)
+        if p.is_dir():
+            raise LogError(f"{path}: is a directory, not a log file")
         try:
             self._fd = os.open(p, os.O_RDONLY)
         except FileNotFoundError:
@@ -180,6 +190,8 @@ class LogFile:
             self.library = ""
             self.data_end = False
             self.truncated_at: int | None = None
+            self.damaged_at: int | None = None     # where the top-level scan derailed in a complete file
+            self.damage: list[str] = []            # what recover skipped or rescanned
             self._scan()
             self.finalised = self.data_end and self._read(size - len(MAGIC), len(MAGIC)) == MAGIC
             if not self.finalised and self.truncated_at is None:
@@ -200,6 +212,50 @@ class LogFile:
 
     # ---------------------------------------------------------------- top-level scan
 
+    def _derail(self, pos: int, why: str) -> int | None:
+        """The scan cannot go on at pos: where to resume (recover and a chunk record follows), or
+        None (stop here: a cut file, or a damaged one without recover)."""
+        complete = self._read(self.size - len(MAGIC), len(MAGIC)) == MAGIC and pos < self.size - len(MAGIC)
+        if complete and self.damaged_at is None:
+            self.damaged_at = pos
+        if not self.recover:
+            self.truncated_at = pos
+            return None
+        nxt = self._next_chunk(pos + 1)
+        if nxt is None:
+            if complete:
+                self._note(f"byte {pos}: {why}; no chunk record after it")
+            self.truncated_at = pos
+            return None
+        self._note(f"byte {pos}: {why}; resumed at the chunk record at byte {nxt} "
+                   f"({nxt - pos} bytes skipped)")
+        return nxt
+
+    _CHUNK_MARKS = (b"\x04\x00\x00\x00zstd", b"\x03\x00\x00\x00lz4")   # compression name, 37 bytes in
+
+    def _next_chunk(self, start: int) -> int | None:
+        """The offset of the next plausible chunk record at or after start (linear search)."""
+        step = 1 << 20
+        pos = start
+        while pos < self.size:
+            block = self._read(pos, step + 64)
+            hits = [i for i in (block.find(m, 37) for m in self._CHUNK_MARKS) if i >= 0]
+            while hits:
+                i = min(hits)
+                cand = pos + i - 37
+                if cand >= start and block[i - 37] == OP_CHUNK:
+                    ln = _U64.unpack_from(block, i - 36)[0]
+                    if cand + 9 + ln <= self.size:
+                        return cand
+                hits = [j for j in (block.find(m, i + 1) for m in self._CHUNK_MARKS) if j >= 0]
+            pos += step
+        return None
+
+    def _note(self, what: str) -> None:
+        import sys
+        self.damage.append(what)
+        print(f"warning: {self.path}: damaged log, {what}", file=sys.stderr, flush=True)
+
     def _scan(self) -> None:
         size = self.size
         pos = len(MAGIC)
@@ -212,9 +268,13 @@ class LogFile:
             ln = _U64.unpack_from(head, 1)[0]
             body = pos + 9
             end = body + ln
-            if end > size:
-                self.truncated_at = pos
-                return
+            if end > size or not 1 <= op <= OP_DATA_END:
+                nxt = self._derail(pos, f"a record (opcode {op}) of {ln} bytes runs past the end of the file"
+                                   if end > size else f"unknown opcode {op}")
+                if nxt is None:
+                    return
+                pos = nxt
+                continue
             if op == OP_CHUNK:
                 raw = self._read(body, min(ln, 64))        # the fixed fields and the compression name
                 r = _Buf(memoryview(raw), 0, len(raw), "chunk")
@@ -239,6 +299,8 @@ class LogFile:
                     if self.chunks and n % 16 == 0 and r.p + n <= len(raw):
                         self.chunks[-1].index[ch] = np.frombuffer(raw, dtype="<u8", count=n // 8,
                                                                   offset=r.p).reshape(-1, 2).copy()
+                    elif self.chunks:
+                        self.chunks[-1].index_ok = False
                 elif op == OP_ATTACHMENT:
                     r.u64()
                     r.u64()
@@ -265,7 +327,13 @@ class LogFile:
                     self.data_end = True
                     return
             except LogError as e:
-                raise LogError(f"{self.path}: {e} at byte {pos}") from None
+                if not self.recover:
+                    raise LogError(f"{self.path}: {e} at byte {pos}; --recover skips it") from None
+                nxt = self._derail(pos, str(e))
+                if nxt is None:
+                    return
+                pos = nxt
+                continue
             pos = end
 
     # ---------------------------------------------------------------- checks
@@ -274,6 +342,10 @@ class LogFile:
         if self.finalised or self.recover:
             return
         n = self.count_complete("cycle")
+        if self.damaged_at is not None:
+            raise LogError(f"{self.path}: the log is damaged at byte {self.damaged_at} of {self.size} (a record "
+                           f"there cannot be read); --recover reads the {n} cycles before it and every "
+                           "intact chunk after it")
         recoverable = (f"{n} cycles in {len(self.complete_chunks())} complete chunks are readable with --recover"
                        if n else "no complete chunk of cycles is recoverable")
         raise LogError(f"{self.path}: the log was not finalised (the recording was killed, or the file is "
@@ -288,8 +360,14 @@ class LogFile:
             return 0
         n = 0
         for c in self.chunks:
-            idx = c.index.get(ch)
-            n += 0 if idx is None else len(idx)
+            if c.index:
+                idx = c.index.get(ch)
+                n += 0 if idx is None else len(idx)
+                continue
+            try:        # a chunk written without its index (the writer stopped right after it)
+                n += len(self._scan_chunk(self._chunk_bytes(c), c).get(ch, ()))
+            except LogError:
+                pass
         return n
 
     def hil_metadata(self) -> dict[str, str]:
@@ -395,14 +473,23 @@ class LogFile:
         for i, c in enumerate(self.chunks):
             try:
                 data = self._chunk_bytes(c)
-            except LogError:
-                if self.recover and i == last:
-                    return
-                raise
+            except LogError as e:
+                if not self.recover:
+                    raise LogError(f"{e}; --recover skips that chunk and reads the others") from None
+                if i < last or self.finalised:         # a cut last chunk is the normal end of a killed run
+                    self._note(f"skipped the chunk at byte {c.offset}, {str(e).rpartition('is ')[2]}")
+                continue
+            index = None
             if c.index and (self.finalised or i < last):
-                yield data, {k: v[:, 1].astype(np.int64) for k, v in c.index.items()}
-            else:
-                yield data, self._scan_chunk(data, c)
+                index = {k: v[:, 1].astype(np.int64) for k, v in c.index.items()}
+                if not c.index_ok or not _index_fits(data, index):
+                    if not self.recover:
+                        raise LogError(f"{self.path}: the message index of the chunk at byte {c.offset} is "
+                                       "damaged (it points outside the chunk's messages); --recover reads that "
+                                       "chunk by a linear scan")
+                    self._note(f"the message index of the chunk at byte {c.offset} is bad; read by a linear scan")
+                    index = None
+            yield data, (self._scan_chunk(data, c) if index is None else index)
         if self.loose:
             # an unchunked file: top-level messages (another writer)
             yield self._read(0, self.size), {k: np.asarray(v, dtype=np.int64) for k, v in self.loose.items()}
@@ -417,6 +504,23 @@ class LogFile:
 
     def __exit__(self, *a: Any) -> None:
         self.close()
+
+
+def _index_fits(data: bytes, index: dict[int, np.ndarray]) -> bool:
+    """Whether every offset of a chunk's message index starts a whole message record of its channel."""
+    u8 = np.frombuffer(data, dtype=np.uint8)
+    for ch, offs in index.items():
+        if not len(offs):
+            continue
+        if offs.min() < 0 or offs.max() + _MSG_HEAD > len(data):
+            return False
+        if np.any(u8[offs] != OP_MESSAGE):
+            return False
+        if np.any(np.ascontiguousarray(_gather(u8, offs, 9, 2)).view("<u2")[:, 0] != ch):
+            return False
+        if np.any(offs + 9 + _record_lengths(u8, offs) > len(data)):
+            return False
+    return True
 
 
 _OPNAMES = {OP_CHUNK: "chunk", OP_MESSAGE_INDEX: "message index", OP_ATTACHMENT: "attachment",
@@ -480,6 +584,7 @@ def run_info(lf: LogFile) -> RunInfo:
     dirty = meta.get("git_dirty")
     return RunInfo(
         path=lf.path, config_doc=_json_attachment(lf, "config.json"), model_doc=_json_attachment(lf, "model.json"),
+        design_doc=_json_attachment(lf, "design.json") if "design.json" in lf.attachments else None,
         dbc_text=lf.attachments.get("bench.dbc", ("", b""))[1].decode("utf-8", "replace"),
         hil_version=meta.get("hil_version", ""), git_revision=meta.get("git_revision", ""),
         git_dirty=None if dirty not in ("true", "false") else dirty == "true",
@@ -596,19 +701,38 @@ class _Decoder:
         self.cycle_cls: Any = None
         self.frame_cls: Any = None
         self.event_cls: Any = None
+        self.chans = chans
         if self.cycle_id is not None:
             ch = chans[self.cycle_id]
-            self.layout = _cycle_layout_of(lf, ch)
+            try:
+                self.layout = _cycle_layout_of(lf, ch)
+            except LogError:
+                raise
+            except Exception as e:  # noqa: BLE001 - a damaged descriptor (bytes for names, ...)
+                raise LogError(f"{lf.path}: the schema of {ch.topic} is damaged ({e})") from None
             if self.layout is None:
-                self.layout = schema.cycle_layout(int(meta.get("n_theta_f", 0)), int(meta.get("n_theta_g", 0)))
-                self.cycle_cls = schema.message_classes(ch.schema_data)[ch.schema_name]
-        self.chans = chans
+                try:
+                    self.layout = schema.cycle_layout(int(meta.get("n_theta_f", 0)), int(meta.get("n_theta_g", 0)))
+                except ValueError:
+                    raise LogError(f"{lf.path}: bad n_theta_f / n_theta_g in its hil.log metadata") from None
+                self.cycle_cls = self._cls(self.cycle_id)
 
     def _cls(self, cid: int) -> Any:
         ch = self.chans[cid]
-        return schema.message_classes(ch.schema_data)[ch.schema_name]
+        try:
+            return schema.message_classes(ch.schema_data)[ch.schema_name]
+        except Exception as e:  # noqa: BLE001 - protobuf refuses a damaged FileDescriptorSet in many ways
+            raise LogError(f"{self.lf.path}: the schema of {ch.topic} is damaged ({str(e)[:120]})") from None
 
     def decode(self, data: bytes, index: dict[int, np.ndarray]) -> ChunkPart:
+        try:
+            return self._decode(data, index)
+        except LogError:
+            raise
+        except Exception as e:  # noqa: BLE001 - messages that do not match their (damaged) schema
+            raise LogError(f"{self.lf.path}: messages do not decode with the log's schema ({e!r:.120})") from None
+
+    def _decode(self, data: bytes, index: dict[int, np.ndarray]) -> ChunkPart:
         part = ChunkPart()
         u8 = np.frombuffer(data, dtype=np.uint8)
         if self.cycle_id is not None:

@@ -13,20 +13,30 @@ under a microsecond; bench/bench_logs.py measures it).  The queue is bounded (qu
 items); when it is full the item is dropped and counted (``on_full="drop"``, the default for
 real-time loops) or the caller waits (``on_full="block"``, for lockstep runs that must not
 lose data).  Drops are reported in ``stats()`` and in the file's ``hil.log_end`` metadata.
+A writer that fails (disk full) says so on stderr at once; the caller's loop goes on, later
+items are counted as lost, and ``close()`` raises LogError saying what was kept (``failure()``).
 
 The writer thread packs each CycleRecord into the fixed-layout protobuf of logs/schema.py and
 hands it to logs.mcapwriter (all indexes on; little GIL time per message and per chunk).  It cuts a chunk (zstd) when the
-chunk holds ``chunk_bytes`` of records or is ``chunk_seconds`` old, and flushes the file after
-every chunk, so a process killed with SIGKILL leaves a file readable up to its last complete
-chunk (``hil log info --recover``).  ``close()`` (idempotent; also run at interpreter exit)
+chunk holds ``chunk_bytes`` of records or is ``chunk_seconds`` old (also while the queue never
+empties), and flushes the file after every chunk, so a process killed with SIGKILL leaves a
+file readable up to its last complete chunk (``hil log info --recover``).  Bound on what
+SIGKILL loses: the open chunk (at most ``chunk_seconds`` = 1 s of writing, or ``chunk_bytes``)
+plus the queue (at most ``queue_size`` items: 16384 by default, 1024 with on_full="block").  ``close()`` (idempotent; also run at interpreter exit)
 writes the summary, so a clean stop always gives a finalised, indexed file.  For SIGTERM to be
-a clean stop the caller's main thread must turn it into an exception: ``stop_on_signals()``.
+a clean stop the caller's main thread must turn it into an exception: ``hil.signals.stop_on_signals()``.
 
 Clock.  Timestamps passed in (CycleTiming fields, frame and event times) are the bench's
 monotonic clock (``time.monotonic_ns``).  MCAP ``log_time`` is that plus the offset to the
 Unix epoch measured at construction, so tools show wall-clock dates; simulation cycles
 (NO_TIMING) get ``log_time = wall_start_ns + round(t_s * 1e9)``.  ``log_time`` is kept
 non-decreasing per channel (a stamp that goes back is clamped; the payload keeps the raw one).
+
+Reproducible logs.  With ``SOURCE_DATE_EPOCH`` set in the environment (the reproducible-builds
+convention, seconds since the epoch) a simulation log is byte-identical from run to run: the
+wall start is that time, and what differs between runs of the same code (monotonic start, pid,
+git revision, queue high water, end time) is written as "" (git_revision "reproducible"), and
+chunks are cut by size only.  ``python -m logs.golden`` uses it.
 """
 
 from __future__ import annotations
@@ -44,7 +54,6 @@ import threading
 import time
 import weakref
 from collections import deque
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
@@ -55,7 +64,8 @@ from hil.errors import LogError
 from logs import schema
 from logs.mcapwriter import McapWriter
 
-DEFAULT_QUEUE_SIZE = 16384
+DEFAULT_QUEUE_SIZE = 16384     # on_full="drop": room for a writer stall of a few seconds at 1 kHz
+BLOCK_QUEUE_SIZE = 1024        # on_full="block": the producer waits anyway, a long queue only adds loss
 DEFAULT_CHUNK_BYTES = 512 * 1024
 DEFAULT_CHUNK_SECONDS = 1.0
 _POLL_S = 0.004               # writer-thread sleep when the queue is empty
@@ -96,6 +106,17 @@ def git_revision(where: str | Path | None = None) -> tuple[str, bool | None]:
     return out
 
 
+def reproducible_epoch_ns() -> int | None:
+    """SOURCE_DATE_EPOCH (seconds) in ns, when set: the recorder then writes reproducible logs."""
+    v = os.environ.get("SOURCE_DATE_EPOCH", "").strip()
+    if not v:
+        return None
+    try:
+        return int(v) * 1_000_000_000
+    except ValueError:
+        raise LogError(f"SOURCE_DATE_EPOCH must be whole seconds since the epoch, got {v!r}") from None
+
+
 def default_dbc_text() -> str:
     from hil.protocol import DBC_PATH
     return Path(DBC_PATH).read_text()
@@ -125,26 +146,6 @@ def _close_all() -> None:  # pragma: no cover - exercised by the subprocess test
             r.close()
 
 
-@contextlib.contextmanager
-def stop_on_signals(signals: tuple[int, ...] = (signal.SIGTERM,)) -> Iterator[None]:
-    """Within the block, SIGTERM (by default) raises KeyboardInterrupt in the main thread, so
-    ``with Recorder(...)`` blocks unwind and finalise their files as on Ctrl-C.  No-op when not
-    called from the main thread."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
-
-    old = {s: signal.signal(s, handler) for s in signals}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 class RecorderStats(NamedTuple):
     cycles_written: int
     frames_written: int
@@ -161,16 +162,18 @@ class Recorder:
     """Writes one run of one case to an MCAP file; see the module docstring."""
 
     def __init__(self, path: str | Path, *, config_doc: dict[str, Any], model_doc: dict[str, Any],
-                 controller_kind: str, n_theta_f: int, n_theta_g: int,
+                 controller_kind: str, design_doc: dict[str, Any] | None = None, n_theta_f: int, n_theta_g: int,
                  source: str = "unknown", case_index: int | None = None, case_name: str | None = None,
                  x0: tuple[float, ...] | list[float] | None = None, period_s: float | None = None,
                  dbc_text: str | None = None, extra_metadata: dict[str, str] | None = None,
-                 queue_size: int = DEFAULT_QUEUE_SIZE, on_full: Literal["drop", "block"] = "drop",
+                 queue_size: int | None = None, on_full: Literal["drop", "block"] = "drop",
                  chunk_bytes: int = DEFAULT_CHUNK_BYTES, chunk_seconds: float = DEFAULT_CHUNK_SECONDS,
                  wall_start_ns: int | None = None, monotonic_to_epoch_ns: int | None = None,
                  compression_level: int = 3) -> None:
         if on_full not in ("drop", "block"):
             raise ValueError(f"on_full must be 'drop' or 'block', got {on_full!r}")
+        if queue_size is None:
+            queue_size = BLOCK_QUEUE_SIZE if on_full == "block" else DEFAULT_QUEUE_SIZE
         if not (isinstance(queue_size, int) and queue_size > 0):
             raise ValueError(f"queue_size must be a positive int, got {queue_size!r}")
         self.path = Path(path)
@@ -178,8 +181,11 @@ class Recorder:
         self._encode = self._layout.encode
         if period_s is None:
             period_s = float(config_doc.get("period_s", 1e-3)) if isinstance(config_doc, dict) else 1e-3
+        self._reproducible = reproducible_epoch_ns() is not None
+        if wall_start_ns is None:
+            wall_start_ns = reproducible_epoch_ns()
         wall = time.time_ns() if wall_start_ns is None else int(wall_start_ns)
-        mono = time.monotonic_ns()
+        mono = 0 if self._reproducible else time.monotonic_ns()
         self._sim_base_ns = wall
         self._mono_offset_ns = (wall - mono) if monotonic_to_epoch_ns is None else int(monotonic_to_epoch_ns)
 
@@ -187,7 +193,7 @@ class Recorder:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._stream = open(self.path, "wb")
         except OSError as e:
-            raise LogError(f"cannot create log file {self.path}: {e.strerror}") from None
+            raise LogError(f"cannot create log file {self.path}: {e.strerror or e}") from None
         try:
             self._mcap = McapWriter(self._stream, compression_level=compression_level,
                                     library=f"hil/{HIL_VERSION} logs.mcapwriter")
@@ -203,12 +209,13 @@ class Recorder:
                 schema.EVENT_TOPIC, "protobuf",
                 self._mcap.register_schema(schema.EVENT_MESSAGE, "protobuf", fds), chan_meta)
             self._event_cls = schema.message_classes(fds)[schema.EVENT_MESSAGE]
-            rev, dirty = git_revision()
+            rev, dirty = ("reproducible", None) if self._reproducible else git_revision()
             created = _dt.datetime.fromtimestamp(wall / 1e9, _dt.timezone.utc).isoformat()
             for name, media, data in (
                     ("config.json", "application/json", _json_bytes(config_doc)),
                     ("model.json", "application/json", _json_bytes(model_doc)),
-                    ("bench.dbc", "text/plain", (dbc_text if dbc_text is not None else default_dbc_text()).encode())):
+                    ("bench.dbc", "text/plain", (dbc_text if dbc_text is not None else default_dbc_text()).encode()),
+                    *([("design.json", "application/json", _json_bytes(design_doc))] if design_doc is not None else [])):
                 self._mcap.add_attachment(name, media, data, log_time=wall, create_time=wall)
             import numpy
             meta = {
@@ -223,12 +230,16 @@ class Recorder:
                 "created_utc": created, "wall_start_ns": str(wall), "monotonic_start_ns": str(mono),
                 "monotonic_to_epoch_ns": str(self._mono_offset_ns),
                 "python": platform.python_version(), "numpy": numpy.__version__,
-                "pid": str(os.getpid()),
+                "pid": "" if self._reproducible else str(os.getpid()),
             }
             for k, v in (extra_metadata or {}).items():
                 meta[f"extra.{k}"] = str(v)
             self._mcap.add_metadata("hil.log", meta)
             self._stream.flush()
+        except OSError as e:                  # a full disk before the run information fits
+            with contextlib.suppress(OSError):
+                self._stream.close()
+            raise LogError(f"cannot write log file {self.path}: {e.strerror or e} (nothing was recorded)") from None
         except Exception:
             self._stream.close()
             raise
@@ -237,7 +248,7 @@ class Recorder:
         self._qmax = queue_size
         self._block = on_full == "block"
         self._chunk_target = int(chunk_bytes)
-        self._chunk_seconds = float(chunk_seconds)
+        self._chunk_seconds = math.inf if self._reproducible else float(chunk_seconds)
         self.dropped_cycles = 0
         self.dropped_frames = 0
         self.dropped_events = 0
@@ -248,6 +259,7 @@ class Recorder:
         self._last_lt = {self._cycle_ch: 0, self._frame_ch: 0, self._event_ch: 0}
         self._high_water = 0
         self._error: BaseException | None = None
+        self._failed_after: int | None = None     # cycles written when the writer failed
         self._stopping = False
         self._closed = False
         self._close_lock = threading.Lock()
@@ -269,7 +281,10 @@ class Recorder:
 
     def frame(self, timestamp_ns: int, arbitration_id: int, data: bytes, direction: str,
               is_extended_id: bool = False) -> None:
-        """Queue one raw CAN frame; direction 'rx' (received) or 'tx' (sent)."""
+        """Queue one raw CAN frame; direction 'rx' (received) or 'tx' (sent). An id with bit 31
+        set (CAN_EFF_FLAG, how hil.transport carries 29-bit ids) is logged as extended."""
+        if arbitration_id & 0x80000000:
+            arbitration_id, is_extended_id = arbitration_id & 0x1FFFFFFF, True
         if len(self._q) < self._qmax:
             self._q.append((timestamp_ns, arbitration_id, data, direction, is_extended_id))
         elif self._block and not self._closed:
@@ -296,6 +311,8 @@ class Recorder:
     # ---------------------------------------------------------------- writer thread
 
     def _run(self) -> None:
+        from hil.realtime import leave_realtime
+        leave_realtime()   # never compete with a real-time control loop at its own priority
         q = self._q
         encode = self._encode
         add = self._mcap.add_message
@@ -315,7 +332,8 @@ class Recorder:
                     try:
                         self._cut_chunk()
                     except Exception as e:  # noqa: BLE001 - reported by close()
-                        self._error, failed = e, True
+                        self._failed(e)
+                        failed = True
                     chunk_t0 = None
                 time.sleep(_POLL_S)
                 continue
@@ -366,9 +384,28 @@ class Recorder:
                         self._cut_chunk()
                         chunk_t0 = None
                 except Exception as e:  # noqa: BLE001 - reported by close(); the loop goes on counting drops
-                    self._error, failed = e, True
+                    self._failed(e)
+                    failed = True
                     self._count_drop(item)
+            if chunk_t0 is not None and not failed and time.monotonic() - chunk_t0 >= self._chunk_seconds:
+                try:                       # flush by time even when the queue never empties
+                    self._cut_chunk()
+                except Exception as e:  # noqa: BLE001 - reported by close()
+                    self._failed(e)
+                    failed = True
+                chunk_t0 = None
             time.sleep(0)   # let a waiting control thread have the GIL between bursts
+
+    def _failed(self, e: BaseException) -> None:
+        """The writer thread could not write (disk full, ...): say so at once; the caller's loop goes
+        on, every later item is counted as lost, close() reports it."""
+        self._error = e
+        self._failed_after = self._n_cycles
+        import sys
+        with contextlib.suppress(Exception):
+            print(f"warning: {self.path}: logging stopped after {self._n_cycles} cycles "
+                  f"({getattr(e, 'strerror', None) or e!r}); the run goes on, the cycles written so far "
+                  "are readable with --recover", file=sys.stderr, flush=True)
 
     def _count_drop(self, item: Any) -> None:
         """Writer-side drops (after a write failure); separate counters from the control thread's."""
@@ -397,6 +434,16 @@ class Recorder:
                              self._high_water,
                              None if self._error is None else repr(self._error))
 
+    def failure(self) -> str | None:
+        """One line on a writer failure (None if none): what failed, what was kept, what was lost."""
+        if self._error is None:
+            return None
+        st = self.stats()
+        why = getattr(self._error, "strerror", None) or repr(self._error)
+        return (f"{self.path}: logging stopped after {self._failed_after} cycles ({why}); "
+                f"{st.cycles_written} cycles reached the writer, those in complete chunks are readable with "
+                f"--recover; {st.dropped_cycles} cycles and {st.dropped_frames} frames were not recorded")
+
     def close(self, reason: str = "closed") -> RecorderStats:
         """Drain the queue, write the summary and close the file (idempotent).  Raises LogError if
         the writer failed (disk full, ...); the file is still finalised when possible."""
@@ -422,19 +469,20 @@ class Recorder:
                         "dropped_frames": str(st.dropped_frames), "dropped_events": str(st.dropped_events),
                         "first_cycle": "" if self._first_cycle is None else str(self._first_cycle),
                         "last_cycle": "" if self._last_cycle is None else str(self._last_cycle),
-                        "queue_high_water": str(st.queue_high_water), "reason": reason,
-                        "writer_error": st.error or "",
-                        "wall_end_ns": str(time.time_ns()),
+                        "queue_high_water": "" if self._reproducible else str(st.queue_high_water),
+                        "reason": reason, "writer_error": st.error or "",
+                        "wall_end_ns": "" if self._reproducible else str(time.time_ns()),
                     })
                     self._mcap.finish()
                     self._stream.close()
                 except Exception as e:  # noqa: BLE001
                     with contextlib.suppress(Exception):
                         self._stream.close()
-                    raise LogError(f"{self.path}: could not finalise the log: {e}") from None
+                    if self._error is None:
+                        self._error, self._failed_after = e, self._n_cycles
+                    raise LogError(f"{self.failure()}; the file was not finalised") from None
                 if self._error is not None:
-                    raise LogError(f"{self.path}: the log writer failed ({self._error!r}); "
-                                   f"{st.dropped_cycles} cycles were not written")
+                    raise LogError(self.failure() or "")
                 return st
             finally:
                 if blocked:

@@ -89,26 +89,129 @@ OVERRUN_HEIGHT = float(2 * max(bit for _, bit in FLAGS))
 EVENT_HEIGHT = 2 * OVERRUN_HEIGHT
 
 
-def blueprint(*, has_timing: bool = True) -> Any:
+# the plots of the default view: (origin, title, entities whose visible series set its y range)
+PLOTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    ("/angle", "x1, x_hat1 and y_d [rad]", ("/angle",)),
+    ("/velocity", "x2 and x_hat2 [rad/s]", ("/velocity",)),
+    ("/force", "u [N] and u_a", ("/force",)),
+    ("/theta", "θ_f and θ_g", ("/theta/f", "/theta/g")),
+    ("/observer_error", "observer error", ("/observer_error", "/observer_error/s")),
+    ("/timing", "loop lateness and compute time [µs]", ("/timing",)),
+    ("/faults", "faults (markers)", ()),
+)
+DEFAULT_TRANSIENT_S = 1.0      # the transient tab's span before the data say otherwise (live view)
+TRANSIENT_KEEP_S = 60.0        # the transient is looked for in the run's first minute
+
+
+class Extent:
+    """What the default view should show, learnt from the data as they are sent: the transient
+    (from the start until the tracking error |y - y_d| has fallen below 5 % of its peak, or
+    0.01 rad, for good; shown twice as long, at least 0.5 s) and, per plot, the y range of its
+    visible series over the transient and over the whole run, peaks included."""
+
+    def __init__(self, groups: Sequence[Group]) -> None:
+        self._groups = groups
+        self.t0_s: float | None = None
+        self.t1_s: float | None = None
+        self._whole: dict[str, tuple[float, float]] = {}
+        self._early: list[tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]] = []   # (t, |e|, entity -> values)
+
+    def update(self, cols: Cols, has_timing: bool) -> None:
+        t = np.asarray(cols["t_s"], dtype=np.float64)
+        if not len(t):
+            return
+        self.t0_s = float(t[0]) if self.t0_s is None else min(self.t0_s, float(t[0]))
+        self.t1_s = float(t[-1]) if self.t1_s is None else max(self.t1_s, float(t[-1]))
+        vals: dict[str, np.ndarray] = {}
+        for g in self._groups:
+            if (g.timing_only and not has_timing) or not g.names:
+                continue
+            shown = [i for i, n in enumerate(g.names) if n not in g.hidden]
+            v = np.asarray(g.values(cols), dtype=np.float64)[:, shown]
+            vals[g.entity] = v
+            lo, hi = _finite_range(v)
+            if lo is not None:
+                old = self._whole.get(g.entity)
+                self._whole[g.entity] = (lo, hi) if old is None else (min(old[0], lo), max(old[1], hi))
+        early = t < self.t0_s + TRANSIENT_KEEP_S
+        if early.any():
+            err = np.abs(np.asarray(cols["y_rad"], dtype=np.float64) - np.asarray(cols["yd_rad"], dtype=np.float64))
+            self._early.append((t[early], err[early], {k: v[early] for k, v in vals.items()}))
+
+    def transient(self) -> tuple[float, float]:
+        """(start, end) of the transient tab, in the `time` timeline's seconds."""
+        if self.t0_s is None:
+            return 0.0, DEFAULT_TRANSIENT_S
+        t = np.concatenate([e[0] for e in self._early])
+        err = np.concatenate([e[1] for e in self._early])
+        ok = np.isfinite(err)
+        if not ok.any():
+            return self.t0_s, min(self.t1_s, self.t0_s + DEFAULT_TRANSIENT_S)
+        band = max(0.05 * float(err[ok].max()), 0.01)
+        large = np.flatnonzero(ok & (err > band))
+        settled = float(t[large[-1]]) if len(large) else self.t0_s
+        end = self.t0_s + max(0.5, 2.0 * (settled - self.t0_s))
+        return self.t0_s, min(self.t1_s, end)
+
+    def ranges(self, start: float | None = None, end: float | None = None) -> dict[str, tuple[float, float]]:
+        """origin -> padded (low, high) of its plot over [start, end] (default: the whole run)."""
+        if start is None:
+            per = self._whole
+        else:
+            per = {}
+            for t, _, vals in self._early:
+                sel = (t >= start) & (t <= end)
+                for k, v in vals.items():
+                    lo, hi = _finite_range(v[sel])
+                    if lo is not None:
+                        old = per.get(k)
+                        per[k] = (lo, hi) if old is None else (min(old[0], lo), max(old[1], hi))
+        out = {}
+        for origin, _, entities in PLOTS:
+            rs = [per[e] for e in entities if e in per]
+            if rs:
+                lo, hi = min(r[0] for r in rs), max(r[1] for r in rs)
+                pad = 0.05 * (hi - lo) if hi > lo else max(abs(hi), 1.0) * 0.05
+                out[origin] = (lo - pad, hi + pad)
+        return out
+
+
+def _finite_range(v: np.ndarray) -> tuple[float | None, float | None]:
+    f = v[np.isfinite(v)]
+    return (float(f.min()), float(f.max())) if f.size else (None, None)
+
+
+def blueprint(*, has_timing: bool = True, extent: Extent | None = None) -> Any:
+    """Two tabs: the transient (the first seconds, where the error is large) and the whole run;
+    y ranges that hold every peak of the visible series when extent knows the data.  The time
+    cursor follows the data (at the end of a recording: a paused cursor at 0 plots nothing)."""
     import rerun.blueprint as rrb
 
-    def ts(origin: str, name: str) -> Any:
-        # every plot shares the time axis, so zooming one zooms all (and sparse markers span the run)
-        return rrb.TimeSeriesView(origin=origin, name=name, axis_x=rrb.archetypes.TimeAxis(link="LinkToGlobal"))
+    start, end = (0.0, DEFAULT_TRANSIENT_S) if extent is None else extent.transient()
+    whole = None if extent is None or extent.t1_s is None else (extent.t0_s, extent.t1_s)
 
-    views = [
-        ts("/angle", "x1, x_hat1 and y_d [rad]"),
-        ts("/velocity", "x2 and x_hat2 [rad/s]"),
-        ts("/force", "u [N] and u_a"),
-        ts("/theta", "θ_f and θ_g"),
-        ts("/observer_error", "observer error"),
-    ]
-    if has_timing:
-        views.append(ts("/timing", "loop lateness and compute time [µs]"))
-    views.append(ts("/faults", "faults (markers)"))
+    def tab(span: tuple[float, float] | None, ranges: dict[str, tuple[float, float]], label: str) -> Any:
+        views = []
+        for origin, title, _ in PLOTS:
+            if origin == "/timing" and not has_timing:
+                continue
+            axis_x = rrb.archetypes.TimeAxis(link="Independent") if span is None else rrb.archetypes.TimeAxis(
+                link="Independent", view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=span[0]),
+                                                             end=rrb.TimeRangeBoundary.absolute(seconds=span[1])))
+            r = ranges.get(origin)
+            views.append(rrb.TimeSeriesView(
+                origin=origin, name=title, axis_x=axis_x,
+                axis_y=None if r is None else rrb.archetypes.ScalarAxis(range=r),
+                plot_legend=rrb.archetypes.PlotLegend("RightTop")))
+        return rrb.Grid(*views, grid_columns=2, name=label)
+
+    tabs = rrb.Tabs(
+        tab((start, end), {} if extent is None else extent.ranges(start, end),
+            f"transient ({start:g}–{end:.3g} s)"),
+        tab(whole, {} if extent is None else extent.ranges(), "whole run"),
+        active_tab=0)
     return rrb.Blueprint(
-        rrb.Vertical(rrb.Grid(*views, grid_columns=2), rrb.TextLogView(origin="/events", name="events"),
-                     row_shares=[5, 1]),
+        rrb.Vertical(tabs, rrb.TextLogView(origin="/events", name="events"), row_shares=[5, 1]),
         rrb.TimePanel(timeline="time", state="collapsed", play_state="following"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
@@ -126,6 +229,7 @@ class RunView:
         self._prev_status = 0
         self._texts = 0
         self._static_sent = False
+        self.extent = Extent(self.groups)
 
     def _send_static(self) -> None:
         import rerun as rr
@@ -134,8 +238,10 @@ class RunView:
                 continue
             if not g.names:
                 continue
+            # min/max per pixel column: a zoomed-out plot keeps its peaks (the default averages them away)
             rr.log(g.entity, rr.SeriesLines(names=list(g.names), colors=list(g.colors),
-                                            visible_series=[n not in g.hidden for n in g.names]),
+                                            visible_series=[n not in g.hidden for n in g.names],
+                                            aggregation_policy="MinMax"),
                    static=True, recording=self.rec)
         rr.log("/faults/status", rr.SeriesLines(names=["status word"], colors=[_GREY], widths=[1.0]), static=True,
                recording=self.rec)
@@ -149,8 +255,9 @@ class RunView:
         import rerun as rr
         return [rr.TimeColumn("cycle", sequence=cycle), rr.TimeColumn("time", duration=t_s)]
 
-    def send(self, cols: Cols, *, faults: bool = True) -> None:
-        """One batch: every series entity once; fault markers unless faults=False."""
+    def send(self, cols: Cols, *, faults: bool = True, extent: bool = True) -> None:
+        """One batch: every series entity once; fault markers unless faults=False; the extent of
+        the default view learns from it unless extent=False (the caller fed it the full batch)."""
         import rerun as rr
         n = len(cols["cycle"])
         if n == 0:
@@ -159,6 +266,8 @@ class RunView:
             self.has_timing = bool(np.any(cols["scheduled_ns"] != 0))
         if not self._static_sent:
             self._send_static()
+        if extent:
+            self.extent.update(cols, bool(self.has_timing))
         idx = self._indexes(cols["cycle"], cols["t_s"])
         for g in self.groups:
             if (g.timing_only and not self.has_timing) or not g.names:
@@ -169,6 +278,10 @@ class RunView:
             rr.send_columns(g.entity, indexes=idx, columns=col.partition(np.full(n, k)), recording=self.rec)
         if faults:
             self.send_faults(cols)
+
+    def blueprint(self) -> Any:
+        """The default blueprint for what was sent so far (the transient and the peaks known)."""
+        return blueprint(has_timing=bool(self.has_timing), extent=self.extent)
 
     def send_faults(self, cols: Cols) -> None:
         """Markers where a Status flag rises and at every overrun, with text entries."""

@@ -1,6 +1,7 @@
 """A log as a Rerun recording: streaming conversion, and starting a viewer on 127.0.0.1.
 
-convert() reads the log in batches of cycles (``iter_cycle_batches``: bounded memory, one
+convert() first finds what the default view should show (the transient, every peak: one pass
+over the cycles, default_blueprint), then reads the log in batches of cycles (``iter_cycle_batches``: bounded memory, one
 chunk decode per MCAP chunk) and sends each batch with ``send_columns`` through
 logs.rerun_view.RunView, into a RecordingStream saved to an .rrd with the default
 blueprint.  ``every`` > 1 keeps every n-th cycle (status-flag and overrun markers are taken
@@ -24,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from hil.errors import HilError, LogError
-from logs.reader import DEFAULT_BATCH, iter_cycle_batches, open_log, read_events, run_info
-from logs.rerun_view import RunView, blueprint
+from logs.reader import DEFAULT_BATCH, LogFile, iter_cycle_batches, open_log, read_events, run_info
+from logs.rerun_view import Extent, RunView, blueprint, groups
 
 
 @dataclass(frozen=True)
@@ -86,17 +87,17 @@ def convert(path: str | Path, out: str | Path | None = None, *, recover: bool = 
                 has_timing = bool(np.any(cols["scheduled_ns"] != 0))
                 if out is not None and recording is None:
                     Path(out).parent.mkdir(parents=True, exist_ok=True)
-                    rec.save(str(out), default_blueprint=blueprint(has_timing=has_timing))
+                    rec.save(str(out), default_blueprint=default_blueprint(lf, info, batch))
                 view = RunView(rec, info.n_theta_f, info.n_theta_g, has_timing=has_timing)
             n = len(cols["cycle"])
             # fault markers from every cycle, the plotted series decimated
             if every > 1:
                 view.send_faults(cols)
                 dec = _decimate(cols, every, seen)
-                view.send(dec, faults=False)
+                view.send(dec, faults=False, extent=False)
                 sent += len(dec["cycle"])
             else:
-                view.send(cols)
+                view.send(cols, extent=False)
                 sent += n
             # recorder events that fall in this batch (by log_time)
             lt = cols["log_time_ns"]
@@ -123,6 +124,22 @@ def convert(path: str | Path, out: str | Path | None = None, *, recover: bool = 
     return ConvertStats(cycles, sent, len(events), time.perf_counter() - t0, size)
 
 
+def default_blueprint(log: Any, info: Any = None, batch: int = DEFAULT_BATCH) -> Any:
+    """The default blueprint of a log: one pass over its cycles finds the transient and every
+    peak (logs.rerun_view.Extent), since a recording holds one blueprint, written first.
+    log: a path or an open LogFile."""
+    if not isinstance(log, LogFile):
+        with open_log(log) as lf:
+            return default_blueprint(lf, info, batch)
+    info = info or run_info(log)
+    extent = Extent(groups(info.n_theta_f, info.n_theta_g))
+    has_timing = False
+    for cols in iter_cycle_batches(log, batch=batch):
+        has_timing = has_timing or bool(np.any(cols["scheduled_ns"] != 0))
+        extent.update(cols, has_timing)
+    return blueprint(has_timing=has_timing, extent=extent)
+
+
 def _flush_takes_blocking(rec: Any) -> bool:
     import inspect
     try:
@@ -134,10 +151,10 @@ def _flush_takes_blocking(rec: Any) -> bool:
 class Viewer:
     """A rerun viewer process we started (ended by its PID, never by name)."""
 
-    def __init__(self, args: list[str], *, detach: bool = False) -> None:
+    def __init__(self, args: list[str], *, detach: bool = False, env: dict[str, str] | None = None) -> None:
         self.args = [viewer_binary(), *args]
         self.proc = subprocess.Popen(self.args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                     stdin=subprocess.DEVNULL, start_new_session=detach)
+                                     stdin=subprocess.DEVNULL, start_new_session=detach, env=env)
 
     @property
     def pid(self) -> int:
@@ -183,14 +200,74 @@ def have_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
-def screenshot(rrd: str | Path, png: str | Path, *, size: str = "1400x880", timeout: float = 120.0) -> None:
-    """A PNG of the default view of rrd with the headless viewer (needs Vulkan: mesa-vulkan-drivers)."""
-    v = Viewer([str(rrd), "--headless", "--bind", "127.0.0.1", "--port", "0", "--screenshot-to", str(png),
-                "--window-size", size])
+def screenshot(rrd: str | Path, png: str | Path, *, size: str = "1400x880", timeout: float = 300.0,
+               port: int = 0) -> Any:
+    """A PNG of the default view of rrd, taken by the headless viewer (needs Vulkan: Debian's
+    mesa-vulkan-drivers).  The viewer runs on 127.0.0.1; the picture is taken through its
+    control API once the whole recording has loaded (a loaded machine loads slowly), with its log
+    notifications off (RUST_LOG=error: no pop-ups over the plots).  Returns the viewer's state
+    (rerun.experimental.ViewerState: the views shown and what each failed to draw, if anything)."""
+    import socket
+
+    from rerun.experimental import ViewerClient
+
+    if port == 0:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+    rrd = Path(rrd).resolve()
+    png = Path(png).resolve()
+    end_ns = _time_end_ns(rrd)
+    env = dict(os.environ, RUST_LOG="error", XDG_RUNTIME_DIR=os.environ.get("XDG_RUNTIME_DIR") or "/tmp")
+    v = Viewer(["--headless", "--bind", "127.0.0.1", "--port", str(port), "--window-size", size], env=env)
+    deadline = time.monotonic() + timeout
     try:
-        rc = v.proc.wait(timeout)
-    except subprocess.TimeoutExpired:
+        _wait_port(port, v, timeout=min(60.0, timeout))
+        client = ViewerClient(f"rerun+http://127.0.0.1:{port}/proxy")
+        client.open(str(rrd))
+        while True:                     # until every cycle of the recording is in the viewer
+            state = client.get_state()
+            ends = [t.end for r in state.recordings for t in r.timelines if t.name == "time" and t.end is not None]
+            if not state.loading and ends and max(ends) >= end_ns and state.views:
+                break
+            if time.monotonic() > deadline:
+                raise HilError(f"the headless viewer had not loaded {rrd.name} after {timeout:.0f} s")
+            time.sleep(0.5)
+        png.parent.mkdir(parents=True, exist_ok=True)
+        # the viewer fetches chunks on demand and its notifications fade after a few seconds:
+        # take pictures until two in a row are the same
+        shots: list[bytes] = []
+        errors = 0
+        while len(shots) < 2 or shots[-1] != shots[-2]:
+            if time.monotonic() > deadline:
+                break
+            try:
+                shots.append(client.take_screenshot())
+            except Exception as e:      # noqa: BLE001 - a render can miss the viewer's 15 s budget when busy
+                errors += 1
+                if errors >= 3:
+                    raise HilError(f"headless screenshot failed ({e}); is mesa-vulkan-drivers installed?") from None
+            time.sleep(2.0)
+        if not shots:
+            raise HilError(f"headless screenshot: no picture within {timeout:.0f} s")
+        png.write_bytes(shots[-1])
+        return client.get_state()
+    except OSError as e:
+        raise HilError(f"headless screenshot failed: {e}") from None
+    finally:
         v.stop()
-        raise HilError(f"headless screenshot did not finish in {timeout:.0f} s") from None
-    if rc != 0 or not Path(png).exists():
-        raise HilError(f"headless screenshot failed (status {rc}); is mesa-vulkan-drivers installed?")
+
+
+def _time_end_ns(rrd: Path) -> int:
+    """The last `time` of the recording in rrd, in ns."""
+    import pyarrow as pa
+    import pyarrow.compute  # noqa: F401
+    from rerun.chunk import RrdReader
+
+    end = 0
+    for ch in RrdReader(str(rrd)).stream():
+        if "time" in ch.timeline_names:
+            t = ch.to_record_batch().column("time")
+            if len(t):
+                end = max(end, int(pa.compute.max(pa.compute.cast(t, pa.int64())).as_py()))
+    return end

@@ -36,6 +36,9 @@ from typing import Any
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
+from controller.protocol import Diagnostics
+from hil.cycle import CycleRecord, CycleTiming
+
 SCHEMA_VERSION = 1
 PACKAGE = f"hil.logs.v{SCHEMA_VERSION}"
 CYCLE_MESSAGE = f"{PACKAGE}.Cycle"
@@ -239,6 +242,11 @@ def _fit(values: tuple[float, ...], n: int) -> tuple[float, ...]:
     return tuple(values) + (math.nan,) * (n - len(values))
 
 
+def _positions(record: Any) -> dict[str, int]:
+    """NamedTuple field name -> its position."""
+    return {name: i for i, name in enumerate(record._fields)}
+
+
 @lru_cache(maxsize=64)
 def cycle_layout(n_f: int, n_g: int) -> CycleLayout:
     fields = cycle_fields(n_f, n_g)
@@ -248,14 +256,20 @@ def cycle_layout(n_f: int, n_g: int) -> CycleLayout:
     tag_val: list[int] = []
     args: list[str] = []
     off = 0
-    # the value expressions, by field name, in terms of r (CycleRecord), tm, d, tr, yd, xh, tf, tg
+    # the value expressions, by field name, in terms of r (CycleRecord), tm, d, tr, yd, xh, tf,
+    # tg; the generated code indexes the tuples (one pack call), the positions come from the
+    # field names
+    r_, tm_, d_ = _positions(CycleRecord), _positions(CycleTiming), _positions(Diagnostics)
     expr = {
-        "cycle": "r[0]", "t_s": "d[0]", "scheduled_ns": "tm[0]", "woke_ns": "tm[1]",
-        "sensor_rx_ns": "tm[2]", "command_tx_ns": "tm[3]", "compute_ns": "tm[4]",
-        "overrun": "1 if tm[5] else 0", "y_rad": "d[1]", "yd_rad": "yd[0]", "yd_dot": "yd[1]",
-        "yd_ddot": "yd[2]", "x_hat1_rad": "xh[0]", "x_hat2_rad_s": "xh[1]", "x1_rad": "x1",
-        "x2_rad_s": "x2", "f_hat": "d[4]", "g_hat": "d[5]", "u_c_n": "d[6]", "u_a": "d[7]",
-        "u_n": "d[8]", "s": "d[9]", "status": "d[10]", "obs_err_rad": "d[1] - xh[0]",
+        "cycle": f"r[{r_['cycle']}]", "t_s": f"d[{d_['t_s']}]",
+        "scheduled_ns": f"tm[{tm_['scheduled_ns']}]", "woke_ns": f"tm[{tm_['woke_ns']}]",
+        "sensor_rx_ns": f"tm[{tm_['sensor_rx_ns']}]", "command_tx_ns": f"tm[{tm_['command_tx_ns']}]",
+        "compute_ns": f"tm[{tm_['compute_ns']}]", "overrun": f"1 if tm[{tm_['overrun']}] else 0",
+        "y_rad": f"d[{d_['y_rad']}]", "yd_rad": "yd[0]", "yd_dot": "yd[1]", "yd_ddot": "yd[2]",
+        "x_hat1_rad": "xh[0]", "x_hat2_rad_s": "xh[1]", "x1_rad": "x1", "x2_rad_s": "x2",
+        "f_hat": f"d[{d_['f_hat']}]", "g_hat": f"d[{d_['g_hat']}]", "u_c_n": f"d[{d_['u_c_n']}]",
+        "u_a": f"d[{d_['u_a']}]", "u_n": f"d[{d_['u_n']}]", "s": f"d[{d_['s']}]",
+        "status": f"d[{d_['status']}]", "obs_err_rad": f"d[{d_['y_rad']}] - xh[0]",
     }
     for i in range(n_f):
         expr[f"theta_f_{i}"] = f"tf[{i}]"
@@ -278,9 +292,9 @@ def cycle_layout(n_f: int, n_g: int) -> CycleLayout:
     packer = struct.Struct("".join(fmt))
     src = (
         "def encode(r):\n"
-        "    tm = r[1]; d = r[2]; tr = r[3]\n"
+        f"    tm = r[{r_['timing']}]; d = r[{r_['diag']}]; tr = r[{r_['truth']}]\n"
         "    x1, x2 = (nan, nan) if tr is None else tr\n"
-        "    yd = d[2]; xh = d[3]; tf = d[11]; tg = d[12]\n"
+        f"    yd = d[{d_['yd']}]; xh = d[{d_['x_hat']}]; tf = d[{d_['theta_f']}]; tg = d[{d_['theta_g']}]\n"
         f"    if len(tf) != {n_f}: tf = fit(tf, {n_f})\n"
         f"    if len(tg) != {n_g}: tg = fit(tg, {n_g})\n"
         f"    return pack({', '.join(args)})\n")

@@ -96,7 +96,7 @@ def columns_to_records(c: dict[str, np.ndarray]) -> Iterator[CycleRecord]:
 def bench_frames(records: list[CycleRecord]) -> list[tuple[int, int, bytes, str]]:
     """The frames a CAN run of these records would carry: SENSOR rx, COMMAND tx, TRUTH rx per
     cycle, PLANT_STATUS rx and CONTROLLER_STATUS tx every 10th cycle (encoded with the codec)."""
-    from hil.protocol import (Command, Fault, Mode, Node, NodeState, Sensor, Status, Truth, encode_command,
+    from hil.protocol import (Command, Fault, Mode, Node, NodeState, Sensor, Heartbeat, Truth, encode_command,
                               encode_sensor, encode_status, encode_truth)
     out = []
     for r in records:
@@ -112,9 +112,9 @@ def bench_frames(records: list[CycleRecord]) -> list[tuple[int, int, bytes, str]
         if k % 10 == 0:
             fault = Fault.SENSOR_TIMEOUT if k >= 900 else Fault.NONE
             st = NodeState.SAFE_STOP if fault else NodeState.RUNNING
-            out.append((base + 70_000, 0x111, encode_status(Status(Node.CONTROLLER, st, fault, 0, (k // 10) & 0xF)).data,
+            out.append((base + 70_000, 0x111, encode_status(Heartbeat(Node.CONTROLLER, st, fault, 0, (k // 10) & 0xF)).data,
                         "tx"))
-            out.append((base + 80_000, 0x110, encode_status(Status(Node.PLANT, NodeState.RUNNING, Fault.NONE, 0,
+            out.append((base + 80_000, 0x110, encode_status(Heartbeat(Node.PLANT, NodeState.RUNNING, Fault.NONE, 0,
                                                                    (k // 10) & 0xF)).data, "rx"))
     return out
 

@@ -32,7 +32,8 @@ separated: less than MIN_EXCITATION of var(u) left unexplained by a cubic polyno
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
+import functools
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -40,7 +41,7 @@ from typing import Any
 import numpy as np
 import scipy.signal
 
-from hil.errors import HilError, LogError
+from controller.errors import HilError, LogError
 
 REQUIRED = ("t_s", "y_rad", "u_n")
 TRUTH = ("x1_rad", "x2_rad_s")
@@ -341,34 +342,56 @@ def _plant_table(info: Any) -> dict[str, Any] | None:
     return None
 
 
+def load_log(path: str | Path, recover: bool = False) -> tuple[str, Any, dict[str, Any] | None]:
+    """One log's part of a dataset: (source, cycles, plant table) of an MCAP log, or
+    (source, Dataset, None) of an .npz dataset.  A module-level function, so an executor
+    can run it in another process.  recover: read a log that was not finalised (or is
+    damaged) up to what is intact."""
+    path = Path(path)
+    if path.suffix == ".npz":
+        return str(path), load_npz(path), None
+    try:
+        from logs.reader import read_cycles, read_run_info
+    except ImportError:
+        raise DataError(f"{path}: reading MCAP logs needs logs.reader, which this build lacks; "
+                        "use an .npz dataset from `hil excite --npz`") from None
+    try:
+        cycles = read_cycles(path, recover=recover)
+    except LogError as e:
+        raise DataError(str(e) if str(e).startswith(str(path)) else f"{path}: {e}") from None
+    try:
+        info = read_run_info(path, recover=recover)
+    except LogError:  # the run info only adds the truth comparison
+        info = None
+    return str(path), cycles, _plant_table(info)
+
+
+MapFn = Callable[[Callable[[Any], Any], Sequence[Any]], Iterable[Any]]
+
+
 def dataset_from_logs(paths: Sequence[str | Path], options: DatasetOptions = DatasetOptions(),
-                      min_samples: int = MIN_SAMPLES) -> Dataset:
-    """The dataset of one or more MCAP logs (via logs.reader), or of .npz files from `hil excite --npz`."""
-    runs: list[tuple[str, Mapping[str, np.ndarray]]] = []
-    plants: list[dict[str, Any] | None] = []
-    npz: list[Dataset] = []
-    for p in paths:
+                      min_samples: int = MIN_SAMPLES, recover: bool = False, map_fn: MapFn = map) -> Dataset:
+    """The dataset of one or more MCAP logs (via logs.reader), or of .npz files from `hil excite --npz`.
+    recover: read logs that were not finalised (or are damaged) up to what is intact.
+    The same file given twice is refused (it would count its samples twice).
+    map_fn(load_log, paths) reads the logs, results in path order: the builtin map by
+    default, or an executor's ordered map (hil.studies.executors) to read them in parallel."""
+    seen: dict[tuple[int, int], Path] = {}
+    for p in paths:                     # bad paths stop here, before any log is read
         path = Path(p)
         if not path.exists():
             raise DataError(f"no such log file: {path}")
-        if path.suffix == ".npz":
-            npz.append(load_npz(path))
-            continue
-        try:
-            from logs.reader import read_cycles, read_run_info
-        except ImportError:
-            raise DataError(f"{path}: reading MCAP logs needs logs.reader, which this build lacks; "
-                            "use an .npz dataset from `hil excite --npz`") from None
-        try:
-            cycles = read_cycles(path)
-        except LogError as e:
-            raise DataError(f"{path}: {e}") from None
-        try:
-            info = read_run_info(path)
-        except LogError:  # the run info only adds the truth comparison
-            info = None
-        runs.append((str(path), cycles))
-        plants.append(_plant_table(info))
+        if path.is_dir():
+            raise DataError(f"{path} is a directory, not a log file")
+        st = path.stat()
+        if (st.st_dev, st.st_ino) in seen:
+            raise DataError(f"{path} is given twice (also as {seen[st.st_dev, st.st_ino]}): its samples would "
+                            "count twice")
+        seen[st.st_dev, st.st_ino] = path
+    loaded = list(map_fn(functools.partial(load_log, recover=recover), list(paths)))
+    runs = [(src, c) for src, c, _ in loaded if not isinstance(c, Dataset)]
+    plants = [pl for _, c, pl in loaded if not isinstance(c, Dataset)]
+    npz = [c for _, c, _ in loaded if isinstance(c, Dataset)]
     if npz and runs:
         raise DataError("mix of .npz datasets and MCAP logs: train from one kind at a time")
     if npz:

@@ -19,17 +19,18 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import scipy.optimize
 
 from controller.fwn import FWN, SHAPE_MAX, Layout, Rule
 from controller.model_file import Model, save_model
+from offline_training.pipeline import REGION
 from plant_emulator.pendulum import PendulumParams, f_g
 
 TABLE_1_F = ((-1, 1), (-2, 1), (1, 2), (0, 1), (2, 3))   # (dilation, wavelets) per rule
 TABLE_2_G = ((-1, 1), (-2, 1), (0, 1), (-3, 1), (1, 1))
-REGION = ((-1.0, 1.0), (-10.0, 10.0))                    # x1 [rad], x2 [rad/s]
 SEED = 20260101
 INPUT_SCALE = tuple(max(abs(lo), abs(hi)) for lo, hi in REGION)  # region -> [-1, 1]^2
 
@@ -84,29 +85,44 @@ def _start(X: np.ndarray, y: np.ndarray, structure: tuple[tuple[int, int], ...],
 
 
 def fit(X: np.ndarray, y: np.ndarray, structure: tuple[tuple[int, int], ...],
-        rng: np.random.Generator, starts: int = 2) -> tuple[FWN, float]:
-    """Best of several starts (the first unjittered) of bounded least squares; the net and its RMS."""
+        rng: np.random.Generator, starts: int = 2, bar: Any = None, name: str = "",
+        max_nfev: int = 1000) -> tuple[FWN, float]:
+    """Best of several starts (the first unjittered) of bounded least squares; the net and its RMS.
+    bar: a tqdm bar advanced once per start, its status the evaluations and RMS so far."""
     best: tuple[float, np.ndarray] | None = None
     for i in range(starts):
         v0, lo, hi = _start(X, y, structure, rng, jitter=0.0 if i == 0 else 1.0)
+        calls = [0]
 
         def residual(v: np.ndarray) -> np.ndarray:
-            return Layout.of(_unpack(v, structure)).basis_batch(X).sum(axis=1) - y
+            r = Layout.of(_unpack(v, structure)).basis_batch(X).sum(axis=1) - y
+            calls[0] += 1
+            if bar is not None and (calls[0] == 1 or not calls[0] % 25):
+                bar.set_postfix_str(f"{name} start {i + 1}/{starts}: {calls[0]} evaluations, "
+                                    f"rms {float(np.sqrt(np.mean(r ** 2))):.3g}")
+            return r
 
-        res = scipy.optimize.least_squares(residual, np.array(v0), bounds=(lo, hi), max_nfev=1000,
+        res = scipy.optimize.least_squares(residual, np.array(v0), bounds=(lo, hi), max_nfev=max_nfev,
                                            x_scale="jac")
         rms = float(np.sqrt(np.mean(res.fun ** 2)))
         if best is None or rms < best[0]:
             best = (rms, res.x)
+        if bar is not None:
+            bar.update(1)
     assert best is not None
     return _unpack(best[1], structure), best[0]
 
 
-def build(params: PendulumParams = PendulumParams()) -> Model:
+def build(params: PendulumParams = PendulumParams(), progress: bool | None = None) -> Model:
+    """The model; progress: a tqdm bar on stderr (None: when stderr is a terminal)."""
+    from tqdm import tqdm
+
     rng = np.random.default_rng(SEED)
     X, f, g = sample(params)
-    net_f, rms_f = fit(X, f, TABLE_1_F, rng)
-    net_g, rms_g = fit(X, g, TABLE_2_G, rng)
+    with tqdm(total=4, desc="least-squares fits", unit="fit", disable=None if progress is None else not progress,
+              dynamic_ncols=True) as bar:
+        net_f, rms_f = fit(X, f, TABLE_1_F, rng, bar=bar, name="f")
+        net_g, rms_g = fit(X, g, TABLE_2_G, rng, bar=bar, name="g")
     return Model(
         net_f, net_g,
         description="Default model for the nominal pendulum, structure of the paper's Tables 1-2.",
@@ -123,8 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("-o", "--output", type=Path,
                     default=Path(__file__).resolve().parent.parent / "controller" / "models" / "paper-structure.json")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
-    model = build()
+    model = build(progress=False if args.quiet else True)
     save_model(model, args.output)
     pv = model.provenance
     print(f"wrote {args.output}: rms f {pv['rms_f']:.4g} (range {pv['range_f']:.4g}), "

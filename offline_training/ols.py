@@ -32,7 +32,7 @@ from typing import Protocol
 
 import numpy as np
 
-from hil.errors import ConfigError
+from controller.errors import ConfigError
 
 
 class Candidates(Protocol):

@@ -90,8 +90,8 @@ def truth_params(plant: dict[str, Any] | None) -> Any:
     """PendulumParams of a plant table, or None (unknown or unreadable)."""
     if not plant:
         return None
-    from hil.config import build
-    from hil.errors import ConfigError
+    from controller.tables import build
+    from controller.errors import ConfigError
     from plant_emulator.pendulum import PendulumParams
     try:
         return build(PendulumParams, plant, "plant")

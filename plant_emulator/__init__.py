@@ -1,1 +1,1 @@
-"""The plant: the inverted pendulum model, its sensor, and (later) its CAN node."""
+"""The plant: the inverted pendulum model, its sensor, plant faults, and the sample/advance sequence every runner shares."""

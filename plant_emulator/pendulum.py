@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from hil.errors import ConfigError
+from controller.errors import ConfigError
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,6 +88,17 @@ def dynamics(t_s: float, x: tuple[float, float], u_n: float, p: PendulumParams) 
         u_n = max(-p.force_limit_n, min(p.force_limit_n, u_n))
     f, g = f_g(x[0], x[1], t_s, p)
     return x[1], f + g * u_n + p.disturbance(t_s)
+
+
+def cart_acceleration(t_s: float, x: tuple[float, float], u_n: float, p: PendulumParams) -> float:
+    """The cart's acceleration [m/s^2] of the classic cart-pole under force u_n (the actuator
+    limit applied): (u + m l (x2^2 sin x1 - x2' cos x1)) / (mc + m). The pendulum model has no
+    cart state; drive emulators use this for the motor position they report."""
+    if p.force_limit_n is not None:
+        u_n = max(-p.force_limit_n, min(p.force_limit_n, u_n))
+    x1, x2 = x
+    _, x2dot = dynamics(t_s, x, u_n, p)
+    return (u_n + p.m * p.l * (x2 * x2 * math.sin(x1) - x2dot * math.cos(x1))) / (p.mc + p.m)
 
 
 def rk4_advance(t_s: float, x: tuple[float, float], u_n: float, duration_s: float,

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from hil.errors import ConfigError
+from controller.errors import ConfigError
 
 
 @dataclass(frozen=True, slots=True)

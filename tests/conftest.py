@@ -10,8 +10,8 @@ vcan tests (marker ``vcan``) need SocketCAN's vcan0:
   (``python -m pytest -p no:cacheprovider NODEIDS``); each stand-in then reports its own
   test's outcome from that session: pass, fail (with the guest's traceback and output) or
   skip. So ``pytest -q`` here runs every vcan test, each reported under its own name, for the
-  price of one guest boot. As root the guest runs at nice -10 on the host (its real-time
-  loops suffer less from other load on the machine).
+  price of one guest boot. The guest is pinned to one host CPU and runs at nice -20 there
+  (see hil.guest.priority_prefix), so a CPU hog on every core cannot starve its real-time loops.
 * when the guest cannot run (it could not boot, or timed out), the vcan tests are skipped
   with the reason — or fail when HIL_REQUIRE_VCAN=1 (set by .ci/run): missing vcan is then
   a failure, not a skip. HIL_VCAN_GUEST=0 turns the guest off (vcan tests skip or fail).
@@ -24,9 +24,9 @@ last bus is shut down).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-import shutil
 import signal
 import sys
 import tempfile
@@ -38,10 +38,18 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, settings
+
+# Property tests have no time bound: hypothesis' default 200 ms deadline per example is a
+# timing assertion, and on a loaded machine it fails tests whose logic is right (measured: one
+# codec example took 856 ms with a CPU hog on both cores). too_slow is the same check for
+# generating data.
+settings.register_profile("hil", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.load_profile("hil")
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS_ENV = "HIL_VCAN_RESULTS"     # the guest session writes its reports here (JSON lines)
-GUEST_TIMEOUT_S = 900
+GUEST_TIMEOUT_S = 1800   # the whole guest session (every vcan test, one after the other); a hang ends here
 
 
 def _require_vcan() -> bool:
@@ -68,10 +76,12 @@ class GuestRun:
         self.error: str | None = None
         self.output = ""
         self.seconds = 0.0
+        self.priority = ""
 
-    def run(self, nodeids: list[str]) -> None:
+    def run(self, nodeids: list[str], say: Callable[[str], None] = lambda line: None) -> None:
+        """Run nodeids in one guest session; say(line) gets its progress (start, tests done)."""
         self.done = True
-        from hil.guest import script_path
+        from hil.guest import priority_prefix, script_path
 
         script = script_path()
         if not script.is_file():
@@ -83,19 +93,39 @@ class GuestRun:
             log = Path(tmp) / "guest.log"
             env = dict(os.environ, **{RESULTS_ENV: str(results)})
             env.setdefault("HIL_UML_TIMEOUT", str(GUEST_TIMEOUT_S))
-            # As root, the guest (an ordinary host process) gets nice -10: the host scheduler
-            # then serves it first when it wants the CPU, which keeps its 1 kHz loops on time
-            # on a busy machine. Without the right to do so it simply runs at nice 0.
-            prio = ["nice", "-n", "-10"] if os.geteuid() == 0 and shutil.which("nice") else []
+            prio = priority_prefix()
+            self.priority = " ".join(prio) or "normal priority"
             argv = [*prio, "bash", str(script), "--rw", tmp, "--", sys.executable, "-m", "pytest", "-q",
                     "-p", "no:cacheprovider", "-o", "addopts=", "--rootdir", str(ROOT),
                     *nodeids]
             t0 = time.perf_counter()
             import subprocess
-            with open(log, "wb") as out:
-                rc = subprocess.run(argv, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, check=False).returncode
+            import threading
+            cache = Path(os.environ.get("HIL_CACHE") or Path.home() / ".cache" / "hil") / "uml" / "ready"
+            say(f"vcan: booting the User-Mode-Linux guest for {len(nodeids)} vcan tests ({self.priority})"
+                + ("" if cache.exists() else "; first run: downloading about 38 MB (user-mode-linux, libc6) "
+                   "from the Debian mirror of this machine's apt sources"))
+            stop = threading.Event()
+
+            def ticker() -> None:      # tests done so far, from the guest's reports
+                while not stop.wait(15.0):
+                    done = 0
+                    if results.exists():
+                        done = len({ln.split('"nodeid": ', 1)[1].split(", ", 1)[0]
+                                    for ln in results.read_text().splitlines() if '"nodeid": ' in ln})
+                    say(f"vcan: {done} of {len(nodeids)} tests done in the guest after "
+                        f"{time.perf_counter() - t0:.0f} s")
+            tick = threading.Thread(target=ticker, daemon=True)
+            tick.start()
+            try:
+                with open(log, "wb") as out:
+                    rc = subprocess.run(argv, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                        stdin=subprocess.DEVNULL, check=False).returncode
+            finally:
+                stop.set()
+                tick.join()
             self.seconds = time.perf_counter() - t0
+            say(f"vcan: guest session done in {self.seconds:.0f} s")
             self.output = log.read_text(errors="replace")
             if results.exists():
                 for line in results.read_text().splitlines():
@@ -139,7 +169,7 @@ class VcanGuestItem(pytest.Item):
     def runtest(self) -> None:
         if not _GUEST.done:
             ids = [it.nodeid for it in self.session.items if isinstance(it, VcanGuestItem)]
-            _GUEST.run(ids)
+            _GUEST.run(ids, say=self._say)
         if _GUEST.error is not None and self.nodeid not in _GUEST.results:
             self._missing(_GUEST.error)
         res = _GUEST.results.get(self.nodeid)
@@ -153,6 +183,15 @@ class VcanGuestItem(pytest.Item):
             raise GuestFailure(res["longrepr"])
         if res["outcome"] == "skipped":
             pytest.skip(f"(in the vcan guest) {res['longrepr']}")
+
+    def _say(self, line: str) -> None:
+        """A line on the terminal now, past pytest's output capture (as live logging does)."""
+        tr = self.config.pluginmanager.getplugin("terminalreporter")
+        capman = self.config.pluginmanager.getplugin("capturemanager")
+        if tr is None or self.config.option.verbose < -1:       # -qq: quiet
+            return
+        with capman.global_and_fixture_disabled() if capman else contextlib.nullcontext():
+            tr.write_line(line)
 
     def _missing(self, why: str) -> None:
         if _require_vcan():
@@ -177,6 +216,13 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             items[i] = VcanGuestItem.from_parent(item.parent, name=item.name, original=item)
 
 
+def pytest_terminal_summary(terminalreporter: Any) -> None:
+    if _GUEST.done:
+        terminalreporter.write_line(
+            f"vcan guest: {len(_GUEST.results)} test(s) in one User-Mode-Linux session, "
+            f"{_GUEST.seconds:.1f} s, at {_GUEST.priority} on the host")
+
+
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:
     """Inside the guest session: write each report for the host (see GuestRun)."""
     path = os.environ.get(RESULTS_ENV)
@@ -189,12 +235,27 @@ def pytest_runtest_logreport(report: pytest.TestReport) -> None:
         longrepr = str(report.longrepr[2])
     elif report.longrepr is not None:
         longrepr = report.longreprtext
+    # the test's output (its measured figures) for the host's report: all of it on failure,
+    # what it printed on a pass (pytest -rA shows it)
     sections = "".join(f"--- {title} ---\n{text}\n" for title, text in report.sections
-                       if report.outcome == "failed")
+                       if report.outcome == "failed" or title == "Captured stdout call")
     with open(path, "a") as f:
         f.write(json.dumps({"nodeid": report.nodeid, "when": report.when,
                             "outcome": report.outcome, "longrepr": longrepr,
                             "sections": sections}) + "\n")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _work_in_a_tmp_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """Every test runs in a directory of pytest's tmp dirs, so whatever a command writes by
+    default (runs/*.mcap, runs/compare, ...) never lands in the checkout."""
+    old = Path.cwd()
+    cwd = tmp_path_factory.mktemp("cwd")
+    os.chdir(cwd)
+    try:
+        yield cwd
+    finally:
+        os.chdir(old)
 
 
 @pytest.fixture
@@ -291,6 +352,10 @@ def spawn(tmp_path: Path) -> Iterator[Callable[..., Child]]:
         if pid == 0:  # child
             rc = 70
             try:
+                # a test process raised for its bus monitor: the node starts at normal
+                # priority and takes its own (--rt-priority)
+                if os.sched_getscheduler(0) != os.SCHED_OTHER:
+                    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
                 fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
                 os.dup2(fd, 1)
                 os.dup2(fd, 2)

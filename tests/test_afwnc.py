@@ -14,6 +14,7 @@ from hil.errors import ConfigError
 from hil.lockstep import run_case
 
 
+@pytest.mark.slow
 def test_projection_keeps_g_hat_above_epsilon_in_a_long_adaptive_run():
     """epsilon close to the true g and a fast, noisy g adaptation make the projection work hard."""
     sc = load_scenario("part-b", ["controller.afwnc.epsilon_g=1.2", "controller.afwnc.gamma_g=500",

@@ -52,6 +52,7 @@ def test_stabilises_part_a_with_the_force_limit(kind):
             assert b.theta_f == a.theta_f and b.theta_g == a.theta_g
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", BASELINES)
 def test_adapted_parameters_stay_bounded_under_noise_and_varying_plant(kind):
     """Noisy sensor, time-varying m and l, a fast reference: theta stays finite, in its balls, g_hat >= eps."""

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from hil.nodes.common import FOREIGN_SENDER, RxCheck, TxSeq, default_timeout_ns
+from hil.drives import ActuatorConfig, SafetyParams
+from hil.drives.bench import FOREIGN_SENDER, BenchDrive, BenchEmulator, RxCheck, TxSeq
+from hil.nodes.common import Supervision, default_timeout_ns
 from hil.nodes.controller import ControllerNode
 from hil.protocol import (
     COMMAND_ID,
@@ -17,7 +19,7 @@ from hil.protocol import (
     Node,
     NodeState,
     Sensor,
-    Status,
+    Heartbeat,
     decode,
     encode_command,
     encode_sensor,
@@ -25,7 +27,6 @@ from hil.protocol import (
 )
 from hil.protocol.codec import profile2_crc
 from hil.transport import RxFrame
-from plant_emulator.node import PlantNode, PlantNodeParams
 
 MS = 1_000_000
 
@@ -45,8 +46,8 @@ class Commands:
         return cmd(force, mode, cycle, self.seq.take(COMMAND_ID))
 
 
-def plant(watchdog_ms: float = 5, ramp_ms: float = 10) -> PlantNode:
-    return PlantNode(PlantNodeParams(round(watchdog_ms * MS), round(ramp_ms * MS)))
+def plant(watchdog_ms: float = 5, ramp_ms: float = 10) -> BenchEmulator:
+    return BenchEmulator(SafetyParams(round(watchdog_ms * MS), round(ramp_ms * MS)))
 
 
 # ------------------------------------------------------------------------------- plant node
@@ -56,7 +57,7 @@ def test_first_run_command_starts_and_applies_force() -> None:
     assert node.state is NodeState.INIT and node.applied_force(0) == 0.0
     assert node.watchdog_deadline_ns() is None          # not armed before the first command
     got = node.on_frame(*c(12.5), now_ns=0, plant_ns=0)
-    assert isinstance(got, Command) and got.force_n == 12.5
+    assert got is not None and got.force_n == 12.5 and got.sample == 0
     assert node.state is NodeState.RUNNING and node.applied_force(0) == 12.5
     assert node.watchdog_deadline_ns() == 5 * MS
     assert node.changed  # the state change is published at once
@@ -77,7 +78,7 @@ def test_watchdog_trips_latches_ramps_and_needs_rearm() -> None:
     node.on_frame(*c(30.0), now_ns=6 * MS, plant_ns=6 * MS)
     assert node.state is NodeState.SAFE_STOP and node.ignored_latched == 1
     status = decode(*node.status_frame())
-    assert isinstance(status, Status)
+    assert isinstance(status, Heartbeat)
     assert (status.state, status.fault) == (NodeState.SAFE_STOP, Fault.WATCHDOG_TIMEOUT)
     assert node.watchdog_deadline_ns() is None   # already safe: not armed
     # explicit re-arm
@@ -98,9 +99,19 @@ def test_zero_ramp_is_immediate_and_safe_stop_command_has_no_fault() -> None:
 def test_disabled_holds_zero_force_and_keeps_watchdog_armed() -> None:
     node, c = plant(), Commands()
     node.on_frame(*c(5.0), now_ns=0, plant_ns=0)
-    node.on_frame(*c(5.0, Mode.DISABLED), now_ns=MS, plant_ns=MS)
+    node.on_frame(*c(0.0, Mode.DISABLED), now_ns=MS, plant_ns=MS)
     assert node.state is NodeState.READY and node.applied_force(MS) == 0.0
     assert node.check_watchdog(6 * MS, 6 * MS)
+
+
+def test_implausible_commands_are_rejected_and_counted() -> None:
+    """Issue 16: a force beyond the actuator's limit, or a stop / re-arm carrying a force."""
+    node, c = BenchEmulator(SafetyParams(5 * MS), max_force_n=100.0), Commands()
+    assert node.on_frame(*c(100.0), now_ns=0, plant_ns=0) is not None      # at the limit: ok
+    for cmd in (c(100.5), c(-1e4), c(5.0, Mode.DISABLED), c(1.0, Mode.SAFE_STOP), c(2.0, Mode.REARM)):
+        assert node.on_frame(*cmd, now_ns=MS, plant_ns=MS) is None
+    assert node.rx.rejects == {"IMPLAUSIBLE": 5} and node.rejected == 5
+    assert node.state is NodeState.RUNNING and node.applied_force(MS) == 100.0
 
 
 def test_invalid_frames_are_rejected_and_counted_by_kind() -> None:
@@ -129,7 +140,7 @@ def test_invalid_frames_are_rejected_and_counted_by_kind() -> None:
 
 def test_controller_status_is_kept_not_counted() -> None:
     node = plant()
-    r = encode_status(Status(Node.CONTROLLER, NodeState.RUNNING, Fault.NONE, 0, 0))
+    r = encode_status(Heartbeat(Node.CONTROLLER, NodeState.RUNNING, Fault.NONE, 0, 0))
     assert node.on_frame(r.arbitration_id, r.data, 0, 0) is None
     assert node.peer_status is not None and node.rx.total == 0
 
@@ -137,9 +148,9 @@ def test_controller_status_is_kept_not_counted() -> None:
 def test_params_are_validated() -> None:
     from hil.errors import ConfigError
     with pytest.raises(ConfigError, match="watchdog"):
-        PlantNodeParams(0)
+        SafetyParams(0)
     with pytest.raises(ConfigError, match="ramp"):
-        PlantNodeParams(MS, -1)
+        SafetyParams(MS, -1)
 
 
 def test_default_timeouts() -> None:
@@ -158,38 +169,104 @@ def test_controller_runs_on_first_sensor_and_times_out_to_safe_stop() -> None:
     node = ControllerNode(5 * MS)
     assert node.sensor_deadline_ns() is None and not node.check_sensor_timeout(10**12)
     s = encode_sensor(Sensor(0.25, 7, 0))
-    assert isinstance(node.on_frame(rx(s.arbitration_id, s.data, 0)), Sensor)
+    m = node.on_frame(rx(s.arbitration_id, s.data, 0))
+    assert m is not None and (m.sample, m.angle_rad) == (7, 0.25)
     assert node.state is NodeState.RUNNING
     sensor, fresh = node.take_sensor()
     assert sensor is not None and sensor.sample == 7 and fresh
     assert node.take_sensor()[1] is False
-    c = decode(*node.command_frame(3.0, 7))
+    c = decode(*node.command_frames(3.0, 7)[0])
     assert isinstance(c, Command) and (c.mode, c.force_n, c.cycle) == (Mode.RUN, 3.0, 7)
     assert not node.check_sensor_timeout(5 * MS - 1)
     assert node.check_sensor_timeout(5 * MS)
     assert (node.state, node.fault) == (NodeState.SAFE_STOP, Fault.SENSOR_TIMEOUT)
-    c2 = decode(*node.command_frame(3.0, 8))
+    c2 = decode(*node.command_frames(3.0, 8)[0])
     assert isinstance(c2, Command) and (c2.mode, c2.force_n) == (Mode.SAFE_STOP, 0.0)
     assert c2.counter == (c.counter + 1) & 0xF
-    st = decode(*node.status_frame())
-    assert isinstance(st, Status) and st.fault is Fault.SENSOR_TIMEOUT
+    st = decode(*node.status_frames()[0])
+    assert isinstance(st, Heartbeat) and st.fault is Fault.SENSOR_TIMEOUT
 
 
-def test_controller_counts_spoofed_commands_and_clamps() -> None:
-    node = ControllerNode(5 * MS)
+def test_controller_stops_on_a_second_sender_of_its_own_frames() -> None:
+    """Issue 16: a COMMAND or CONTROLLER_STATUS this node did not send means a second
+    controller (or a spoofer) on the bus: counted FOREIGN_SENDER, and the node stops at once."""
+    events: list[tuple[str, str, int, int]] = []
+    node = ControllerNode(5 * MS, events=lambda *e: events.append(e))
+    s = encode_sensor(Sensor(0.25, 7, 0))
+    node.on_frame(rx(s.arbitration_id, s.data, 0))
+    assert node.state is NodeState.RUNNING
     for i, fid in enumerate((COMMAND_ID, CONTROLLER_STATUS_ID)):
         data = encode_command(Command(1.0, Mode.RUN, 0, i)).data if fid == COMMAND_ID else \
-            encode_status(Status(Node.CONTROLLER, NodeState.RUNNING, Fault.NONE, 0, i)).data
-        assert node.on_frame(rx(fid, data, i)) is None
-    assert node.rx.rejects[FOREIGN_SENDER] == 2
-    node.command_frame(1e9, 0)  # out of the DBC range: clamped and counted, never wrapped
-    assert node.clamped == {"force_n": 1}
+            encode_status(Heartbeat(Node.CONTROLLER, NodeState.RUNNING, Fault.NONE, 0, i)).data
+        assert node.on_frame(rx(fid, data, MS + i)) is None
+    assert node.rejects[FOREIGN_SENDER] == 2
+    assert (node.state, node.fault) == (NodeState.SAFE_STOP, Fault.BAD_FRAME_LIMIT)
+    assert node.reason is not None and "another sender" in node.reason
+    assert [e[0] for e in events] == ["BAD_FRAME_LIMIT"]
+    c = decode(*node.command_frames(3.0, 8)[0])
+    assert isinstance(c, Command) and c.mode is Mode.SAFE_STOP
+
+
+def test_controller_clamps_to_the_actuator_limit_and_the_dbc_range() -> None:
+    node = ControllerNode(5 * MS)
+    c = decode(*node.command_frames(1e9, 0)[0])    # beyond max_force_n (5000 N by default)
+    assert isinstance(c, Command) and c.force_n == ActuatorConfig().max_force_n
+    assert node.clamped == {"max_force_n": 1}
+    wide = ControllerNode(5 * MS, BenchDrive(ActuatorConfig(max_force_n=1e9)))
+    wide.command_frames(1e9, 0)      # out of the DBC range: clamped and counted, never wrapped
+    assert wide.clamped == {"force_n": 1}
+
+
+def test_bad_frame_limit_counts_rejects_in_a_sliding_window() -> None:
+    node = ControllerNode(5 * MS, supervision=Supervision(bad_frame_limit=3, bad_frame_window_ns=10 * MS))
+    bad = bytes(8)                                  # a SENSOR with a wrong CRC
+    for t in (0, 4 * MS, 8 * MS, 12 * MS, 16 * MS, 20 * MS):   # 3 per 10 ms at most: no trip
+        node.on_frame(rx(SENSOR_ID, bad, t))
+    assert node.reason is None and node.rejects["BAD_CRC"] == 6
+    node.on_frame(rx(SENSOR_ID, bad, 21 * MS))      # 4 within 10 ms (12, 16, 20, 21)
+    assert node.fault is Fault.BAD_FRAME_LIMIT and node.reason is not None
+    assert "more than 3 rejected frames within 10 ms" in node.reason
+
+
+def test_controller_heartbeat_timeout_and_actuator_state() -> None:
+    node = ControllerNode(50 * MS, supervision=Supervision(peer_timeout_ns=20 * MS))
+    s = encode_sensor(Sensor(0.0, 0, 0))
+    node.on_frame(rx(s.arbitration_id, s.data, 0))           # armed at the first measurement
+    st = encode_status(Heartbeat(Node.PLANT, NodeState.RUNNING, Fault.NONE, 0, 0))
+    node.on_frame(rx(st.arbitration_id, st.data, 10 * MS))
+    node.supervise(29 * MS)
+    assert node.reason is None
+    node.supervise(30 * MS)                                  # 20 ms after the last heartbeat
+    assert node.fault is Fault.HEARTBEAT_TIMEOUT and node.reason == "no heartbeat from the peer for 20 ms"
+    node2 = ControllerNode(50 * MS)
+    node2.on_frame(rx(s.arbitration_id, s.data, 0))
+    st = encode_status(Heartbeat(Node.PLANT, NodeState.SAFE_STOP, Fault.WATCHDOG_TIMEOUT, 0, 0))
+    node2.on_frame(rx(st.arbitration_id, st.data, MS))
+    node2.supervise(MS)
+    assert node2.fault is Fault.ACTUATOR_FAULT and node2.reason is not None
+    assert "SAFE_STOP (fault WATCHDOG_TIMEOUT)" in node2.reason
+
+
+def test_implausible_sensor_jumps_and_gaps_are_rejected() -> None:
+    drive = BenchDrive(ActuatorConfig(max_rate_rad_s=10.0, angle_tolerance_rad=0.001), 1e-3, 5)
+    seq = TxSeq()
+
+    def sensor(angle: float, sample: int) -> Any:
+        return drive.on_frame(rx(SENSOR_ID, encode_sensor(Sensor(angle, sample, seq.take(SENSOR_ID))).data, 0))
+
+    assert sensor(0.1, 100) is not None
+    assert sensor(0.1 + 0.010, 101) is not None     # 10 rad/s * 1 ms + 1 mrad: at the bound
+    assert sensor(0.2, 102) is None                 # a jump no pendulum makes in one period
+    assert sensor(0.110 + 0.030, 104) is not None   # 3 periods after the last accepted one
+    assert sensor(0.140, 110) is None               # 6 samples on: more than max_gap_samples
+    assert sensor(0.140, 103) is None               # before the last one
+    assert drive.rejects == {"IMPLAUSIBLE": 3}
 
 
 def test_rxcheck_streams_are_independent() -> None:
     chk = RxCheck(frozenset())
     s0 = encode_sensor(Sensor(0.0, 0, 3))
-    p0 = encode_status(Status(Node.PLANT, NodeState.RUNNING, Fault.NONE, 0, 3))
+    p0 = encode_status(Heartbeat(Node.PLANT, NodeState.RUNNING, Fault.NONE, 0, 3))
     assert chk.check(SENSOR_ID, s0.data) is not None
     assert chk.check(PLANT_STATUS_ID, p0.data) is not None
     assert chk.total == 0

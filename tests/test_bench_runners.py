@@ -15,7 +15,9 @@ from hil.config import load_scenario, make_controller
 from hil.cycle import CycleRecord
 from hil.lockstep import run_case
 from hil.nodes import controller as cn
-from hil.nodes.common import RunMode, StopFlag, TxSeq
+from hil.drives.bench import TxSeq
+from hil.nodes.common import RunMode
+from hil.signals import StopFlag
 from hil.protocol import (
     COMMAND_ID,
     PLANT_STATUS_ID,
@@ -24,7 +26,7 @@ from hil.protocol import (
     Mode,
     NodeState,
     Sensor,
-    Status,
+    Heartbeat,
     Truth,
     decode,
     encode_command,
@@ -32,7 +34,8 @@ from hil.protocol import (
     encode_truth,
 )
 from hil.transport import RxFrame, TransportStats
-from plant_emulator import node as pn
+from hil.drives import SafetyParams
+from hil.nodes import plant as pn
 from plant_emulator.emulation import Emulation
 
 MS = 1_000_000
@@ -40,7 +43,7 @@ SC = load_scenario("part-a")
 
 
 def emulator_params(mode: RunMode, steps: int | None, watchdog_ms: float = 1000) -> pn.EmulatorParams:
-    return pn.EmulatorParams(mode, MS, steps, pn.PlantNodeParams(round(watchdog_ms * MS), 10 * MS))
+    return pn.EmulatorParams(mode, MS, steps, SafetyParams(round(watchdog_ms * MS), 10 * MS))
 
 
 def bits(a: Any) -> np.ndarray:
@@ -81,7 +84,7 @@ def test_lockstep_over_virtual_bus_is_bit_identical_to_run_case(virtual_bus: Any
     assert records[5].diag.u_n == ref.diagnostics[5].u_n
     assert records[5].truth is not None                                  # PLANT_TRUTH arrived first
     assert records[5].truth[0] == pytest.approx(ref.x[5, 0], abs=1e-6)
-    assert e.node is not None and e.node.rx.total == 0 and c.node is not None and c.node.rx.total == 0
+    assert e.node is not None and e.node.rx.total == 0 and c.node is not None and not c.node.rejects
 
 
 def test_lockstep_controller_times_out_without_a_plant(virtual_bus: Any) -> None:
@@ -190,16 +193,19 @@ def test_realtime_controller_on_a_simulated_clock_equals_lockstep() -> None:
         publish(clock.now_ns() + MS // 2)
 
     fake = FakeTransport(clock, on_send)
-    publish(0)
+    publish(MS)          # after the start: what is buffered before the loop is flushed
     c = cn.run_realtime(fake, make_controller(SC),
                         cn.ControllerParams(RunMode.REALTIME, SC.period_s, n, 5 * MS), clock=clock)
-    assert c.reason == f"completed {n} slots" and c.overruns == 0 and c.stale == 0
+    # stale by its bus stamp: only slot 0's sample (this fake plant publishes sample k + 1 only
+    # after the command for k, so sample 0 is 2.5 ms old at slot 0)
+    assert c.reason == f"completed {n} slots" and c.overruns == 0 and c.stale == 1
     assert np.array_equal(bits(applied), bits(ref.u))
-    # phase lock: sample 0 at t=0, then 2 silent periods end the lock -> first slot at 2.5 ms
-    assert c.scheduled_ns[0] == 2 * MS + MS // 2 and c.scheduled_ns[1] - c.scheduled_ns[0] == MS
+    # phase lock: sample 0 at 1 ms, then 2 silent periods end the lock -> first slot at 3.5 ms
+    assert c.scheduled_ns[0] == 3 * MS + MS // 2 and c.scheduled_ns[1] - c.scheduled_ns[0] == MS
+    assert c.flushed == 0
     assert all(w == s for w, s in zip(c.woke_ns, c.scheduled_ns))     # simulated: never late
     last = decode(*fake.sent[-1][1:])
-    assert isinstance(last, Status)
+    assert isinstance(last, Heartbeat)
     modes = [decode(f, d).mode for _, f, d in fake.sent if f == COMMAND_ID]  # type: ignore[union-attr]
     assert modes[-1] is Mode.SAFE_STOP and modes.count(Mode.RUN) == n
 
@@ -219,6 +225,30 @@ def test_realtime_controller_sends_safe_stop_when_sensors_stop() -> None:
     # last sensor at 59 ms; the loop wakes at x.5 ms; timeout 5 ms -> safe stop at 64.5 ms
     assert first_stop - 59 * MS <= 5 * MS + MS
     assert c.stale >= 4
+
+
+@pytest.mark.parametrize("one_before_the_stall", [False, True])
+def test_realtime_controller_relocks_when_the_stream_breaks_while_locking(one_before_the_stall: bool) -> None:
+    """A streaming plant that stalls during the phase lock (20 ms silence, its sample index
+    jumping by 20, far beyond the 5 ms timeout's plausible gap): the lock starts again on the
+    resumed stream instead of rejecting it as IMPLAUSIBLE and stopping on SENSOR_TIMEOUT; also
+    when the stall comes right after the first fresh SENSOR (sample 10: not a plant waiting
+    for its first command, which would send sample 0)."""
+    clock = SimulatedClock(0)
+    fake = FakeTransport(clock)
+    seq = TxSeq()
+    samples = [*range(1, 11), *range(31, 200)]          # 1..10 ms, then nothing until 31 ms
+    if one_before_the_stall:
+        samples = [10, *range(31, 200)]
+    for k in samples:
+        fake.deliver(k * MS, *encode_sensor(Sensor(0.01, k, seq.take(0x100)))[:2])
+    c = cn.run_realtime(fake, make_controller(SC),
+                        cn.ControllerParams(RunMode.REALTIME, SC.period_s, 20, 5 * MS), clock=clock)
+    assert c.reason == "completed 20 slots" and c.exit_code == 0, c.reason
+    assert c.relocks == 1 and c.summary()["phase_relocks"] == 1
+    assert c.node is not None and not c.node.rejects, dict(c.node.rejects)
+    # locked on samples 31..80 of the resumed stream: slot 0 half a period after sample 81
+    assert c.scheduled_ns[0] == 81 * MS + MS // 2 and c.stale == 0
 
 
 def test_realtime_emulator_watchdog_trips_at_its_deadline() -> None:
@@ -251,25 +281,37 @@ def test_realtime_loops_keep_running_through_enobufs() -> None:
 
     fake = FakeTransport(clock, fail=every_third)
     e = pn.run_realtime(fake, Emulation(SC.plant, SC.sensor, SC.period_s), (0.1, 0.0),
-                        pn.EmulatorParams(RunMode.REALTIME, MS, None, pn.PlantNodeParams(5 * MS),
+                        pn.EmulatorParams(RunMode.REALTIME, MS, None, SafetyParams(5 * MS),
                                           start_timeout_ns=50 * MS), clock=clock)
     assert e.reason == "no command within the start timeout"
     assert fake.stats.tx_errors["ENOBUFS"] > 10 and e.ticks >= 50
 
 
 def test_sink_never_sees_io_and_gets_every_cycle() -> None:
+    """The sink gets one plain CycleRecord per cycle, only after that cycle's COMMAND has gone out
+    (it never stands between a measurement and its command)."""
     got: list[int] = []
+    commands_out: list[int] = []
     clock = SimulatedClock(0)
     fake = FakeTransport(clock)
     seq = TxSeq()
     for k in range(80):
         fake.deliver(k * MS, *encode_sensor(Sensor(0.0, k, seq.take(0x100)))[:2])
+
+    def sink(r: Any) -> None:
+        assert type(r) is CycleRecord
+        got.append(r.cycle)
+        commands_out.append(sum(1 for _, fid, _ in fake.sent if fid == COMMAND_ID))
+
     c = cn.run_realtime(fake, make_controller(SC),
                         cn.ControllerParams(RunMode.REALTIME, SC.period_s, 8, 5 * MS),
-                        clock=clock, sink=lambda r: got.append(r.cycle))
+                        clock=clock, sink=sink)
     assert got == list(range(8))
-    # phase lock on samples 0..49 (arriving at k ms): slot 0 half a period after sample 50
-    assert c.scheduled_ns[0] == 50 * MS + MS // 2 and c.stale == 0
+    assert commands_out == list(range(1, 9))     # record k arrives after command k was sent
+    # sample 0 (at t = 0, buffered before the loop started) is flushed unread; phase lock on
+    # samples 1..50 (arriving at k ms): slot 0 half a period after sample 51
+    assert c.flushed == 1
+    assert c.scheduled_ns[0] == 51 * MS + MS // 2 and c.stale == 0
 
 
 

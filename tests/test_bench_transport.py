@@ -138,9 +138,16 @@ def test_echo_filter_drops_own_frames_only(virtual_bus: Any) -> None:
 
 
 def test_close_is_idempotent(virtual_bus: Any) -> None:
+    """The first close() shuts the python-can bus down; a second one does nothing."""
     t = virtual_bus()
+    calls = []
+    real = t.bus.shutdown
+    t.bus.shutdown = lambda: (calls.append(1), real())[1]
+    with t:                                     # the context manager closes too
+        pass
+    assert calls == [1] and t.bus._is_shutdown
     t.close()
-    t.close()  # idempotent
+    assert calls == [1]
 
 
 # ------------------------------------------------------------------------------- clock and loop

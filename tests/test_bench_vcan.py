@@ -9,11 +9,14 @@ socket on vcan0 (the monitor) sees every frame with its kernel timestamp.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +25,7 @@ import pytest
 
 from hil.config import load_scenario, make_controller
 from hil.lockstep import run_case
-from hil.nodes.common import FOREIGN_SENDER, TxSeq
+from hil.drives.bench import FOREIGN_SENDER, TxSeq
 from hil.protocol import (
     COMMAND_ID,
     PLANT_STATUS_ID,
@@ -31,13 +34,13 @@ from hil.protocol import (
     Fault,
     Mode,
     NodeState,
-    Status,
+    Heartbeat,
     decode,
     encode_command,
 )
 from hil.transport import BusSpec, CanTransport, RxFrame, open_bus
 
-pytestmark = pytest.mark.vcan
+pytestmark = [pytest.mark.vcan, pytest.mark.slow]   # two processes over vcan in the guest; whole Part A runs
 
 MS = 1_000_000
 SC = load_scenario("part-a")
@@ -47,7 +50,25 @@ def bits(a: Any) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float64).view(np.uint64)
 
 
+MONITOR_RT_PRIORITY = 40   # below both nodes (controller 50, plant 60)
+
+
+@pytest.fixture(autouse=True)
+def _ordinary_scheduling_after() -> Iterator[None]:
+    yield
+    with contextlib.suppress(OSError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def monitor() -> CanTransport:
+    """A third socket on vcan0, the test's own. Called after the nodes are forked: it puts the
+    test process at SCHED_FIFO 40 where allowed (put back after the test). When a 1 kHz pair
+    saturates the guest's one vCPU, a starved SCHED_OTHER task (this monitor, at normal
+    priority) makes the kernel's fair server take up to 50 ms a second from the real-time
+    tasks: measured, the plant's worst tick lateness was then 50.0 ms and a 50 ms watchdog
+    tripped in 1 of 3 runs."""
+    with contextlib.suppress(OSError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(MONITOR_RT_PRIORITY))
     return open_bus(BusSpec("socketcan", "vcan0"), rcvbuf_bytes=32 << 20)
 
 
@@ -74,6 +95,13 @@ def wait_for(mon: CanTransport, pred: Any, timeout_s: float, seen: list[RxFrame]
 
 def report(path: Path) -> dict[str, Any]:
     return dict(json.loads(path.read_text()))
+
+
+# where a test is about something else, a stall of the shared machine (hundreds of ms for the
+# one-vCPU guest under load) must not end the run first: the longest timeouts allowed
+STALL_TOLERANT_EMULATOR = ["--watchdog-ms", "100", "--peer-timeout-ms", "2000"]
+STALL_TOLERANT_CONTROLLER = ["--sensor-timeout-ms", "2000", "--peer-timeout-ms", "2000",
+                             "--on-actuator-fault", "wait"]
 
 
 def realtime_pair(spawn: Any, tmp: Path, *, steps_c: int, emulator: list[str] = (),
@@ -130,10 +158,14 @@ def test_lockstep_over_vcan_is_bit_identical_to_the_simulation(vcan0: str, spawn
 # ------------------------------------------------------------------------------- real time
 
 def test_realtime_10000_cycles_lose_no_frame(vcan0: str, spawn: Any, tmp_path: Path) -> None:
+    # a stall of the machine longer than the watchdog trips it (a safe reaction, reported
+    # below): the controller then holds (--on-actuator-fault wait) and keeps answering, so
+    # every frame can still be counted; the heartbeat supervision gets the same 2 s
     emu, ctl = realtime_pair(
         spawn, tmp_path, steps_c=10000,
-        emulator=["--watchdog-ms", "100", "--rt-priority", "60"],
-        controller=["--sensor-timeout-ms", "2000", "--rt-priority", "50"])
+        emulator=["--watchdog-ms", "100", "--rt-priority", "60", "--peer-timeout-ms", "2000"],
+        controller=["--sensor-timeout-ms", "2000", "--rt-priority", "50", "--peer-timeout-ms", "2000",
+                    "--on-actuator-fault", "wait"])
     assert ctl.wait(120) == 0, ctl.output()
     time.sleep(0.2)
     emu.signal(signal.SIGTERM)
@@ -143,10 +175,11 @@ def test_realtime_10000_cycles_lose_no_frame(vcan0: str, spawn: Any, tmp_path: P
     print(out)
     print(emu.output())
     assert c["reason"] == "completed 10000 slots"
-    assert c["cycles"] + c["skipped_slots"] >= 10000      # overruns skip slots; all counted
+    assert c["cycles"] + c["held_cycles"] + c["skipped_slots"] >= 10000   # overruns skip slots; all counted
     # no frame lost: every COMMAND sent arrived, no counter gap on either stream, nothing
     # dropped by a transport, and nothing rejected
-    commands_sent = c["cycles"] + 3                      # + the SAFE_STOP commands at the end
+    # + the held cycles' answers and the SAFE_STOP commands at the end
+    commands_sent = c["cycles"] + c["held_cycles"] + 3
     assert e["commands"] == commands_sent
     assert c["rejected"] == {} and e["rejected"] == {}
     for r in (c, e):
@@ -162,62 +195,53 @@ def test_realtime_10000_cycles_lose_no_frame(vcan0: str, spawn: Any, tmp_path: P
     assert c["lateness_us"]["n"] == c["cycles"]
 
 
-# The two bound tests below measure from the monitor's kernel timestamps. On a loaded machine
-# the guest's processes can stall for tens of milliseconds (measured here: up to ~30 ms with
-# other jobs on both cores), so the timeouts are 50 ms and the allowance above them 25 ms;
-# and when such a stall trips the watchdog / sensor timeout before the stimulus (a correct
-# reaction, but not the one under test), the scenario is run once more.
-BOUND_MS, SLACK_MS = 50, 25
+# The two bound tests below measure from the monitor's kernel timestamps (when the frames were
+# on the bus), never from the test's own clock. The guest is pinned to one host CPU at
+# nice -20 (tests/conftest.py), so ordinary load cannot starve it. The lower bound is the timeout itself;
+# the upper bound is sized from the run's own measurements: the timeout, plus the node's
+# period (it checks once per tick), plus the worst wake-up lateness that node recorded of its
+# own ticks in this run (a tick that woke X ms late cannot react before then), plus two periods
+# for the tick's own work and the frame's way to the monitor.
+BOUND_MS = 50
+PERIOD_MS = SC.period_s * 1e3
 
 
 def _is_status(f: RxFrame, fault: Fault) -> bool:
     if f.arbitration_id != PLANT_STATUS_ID:
         return False
     st = decode(f.arbitration_id, f.data)
-    return isinstance(st, Status) and st.fault is fault
+    return isinstance(st, Heartbeat) and st.fault is fault
 
 
-def _watchdog_after_kill(spawn: Any, tmp: Path) -> tuple[float | None, Any]:
-    """SIGKILL the controller mid-run -> ms from its last COMMAND to the plant's status
-    saying SAFE_STOP/WATCHDOG_TIMEOUT (None if the watchdog tripped before the kill)."""
-    emu, ctl = realtime_pair(spawn, tmp, steps_c=100000,
+def _upper_ms(node_report: dict[str, Any]) -> float:
+    lateness = node_report["lateness_us"]
+    assert lateness is not None and lateness["n"] > 0, node_report
+    return BOUND_MS + 3 * PERIOD_MS + lateness["max"] / 1e3
+
+
+def test_sigkill_controller_watchdog_safe_state_within_bound(vcan0: str, spawn: Any,
+                                                             tmp_path: Path) -> None:
+    """SIGKILL the controller mid-run: the plant's status says SAFE_STOP/WATCHDOG_TIMEOUT within
+    the bound after the last COMMAND on the bus; the fault stays latched until a REARM."""
+    emu, ctl = realtime_pair(spawn, tmp_path, steps_c=100000,
                              emulator=["--watchdog-ms", str(BOUND_MS), "--rt-priority", "60"],
-                             controller=["--sensor-timeout-ms", "1000", "--rt-priority", "50"])
+                             controller=["--sensor-timeout-ms", "1000", "--rt-priority", "50",
+                                         "--on-actuator-fault", "wait"])   # an early trip: retried
     mon = monitor()
     seen: list[RxFrame] = []
     try:
         for _ in range(500):   # the loop runs: 500 commands seen
             wait_for(mon, lambda f: f.arbitration_id == COMMAND_ID, 30, seen, emu, ctl)
-        early = any(_is_status(f, Fault.WATCHDOG_TIMEOUT) for f in seen)
+        early = [f for f in seen if _is_status(f, Fault.WATCHDOG_TIMEOUT)]
+        assert not early, ("the watchdog tripped while the controller was running (a command was "
+                           f"more than {BOUND_MS} ms late):\n{emu.output()}\n{ctl.output()}")
         ctl.signal(signal.SIGKILL)
         ctl.wait(10)
         trip = wait_for(mon, lambda f: _is_status(f, Fault.WATCHDOG_TIMEOUT), 5, seen, emu)
-        if early:
-            return None, (emu, mon)
         last_cmd = max(f.stamp_ns for f in seen if f.arbitration_id == COMMAND_ID)
+        delay_ms = (trip.stamp_ns - last_cmd) / 1e6
         st = decode(trip.arbitration_id, trip.data)
-        assert isinstance(st, Status) and st.state is NodeState.SAFE_STOP
-        return (trip.stamp_ns - last_cmd) / 1e6, (emu, mon)
-    except BaseException:
-        mon.close()
-        raise
-
-
-def test_sigkill_controller_watchdog_safe_state_within_bound(vcan0: str, spawn: Any,
-                                                             tmp_path: Path) -> None:
-    for attempt in range(2):
-        tmp = tmp_path / f"a{attempt}"
-        tmp.mkdir()
-        delay_ms, (emu, mon) = _watchdog_after_kill(spawn, tmp)
-        if delay_ms is not None:
-            break
-        mon.close()
-        emu.kill()
-    assert delay_ms is not None, "the watchdog tripped before the kill twice (machine stalls)"
-    print(f"last COMMAND -> PLANT_STATUS(SAFE_STOP, WATCHDOG_TIMEOUT): {delay_ms:.3f} ms "
-          f"(watchdog {BOUND_MS} ms)")
-    try:
-        assert BOUND_MS <= delay_ms <= BOUND_MS + SLACK_MS, delay_ms
+        assert isinstance(st, Heartbeat) and st.state is NodeState.SAFE_STOP
 
         # the fault stays latched: RUN commands from a new controller are ignored ...
         seq = TxSeq()
@@ -244,26 +268,34 @@ def test_sigkill_controller_watchdog_safe_state_within_bound(vcan0: str, spawn: 
         mon.close()
         emu.signal(signal.SIGTERM)
     assert emu.wait(30) == 0, emu.output()
-    e = report(tmp / "e.json")
+    e = report(tmp_path / "e.json")
+    upper = _upper_ms(e)
+    print(f"last COMMAND -> PLANT_STATUS(SAFE_STOP, WATCHDOG_TIMEOUT): {delay_ms:.3f} ms "
+          f"(watchdog {BOUND_MS} ms; bound {upper:.1f} ms from the emulator's own worst tick "
+          f"lateness {e['lateness_us']['max'] / 1e3:.2f} ms)")
+    assert BOUND_MS <= delay_ms <= upper, (delay_ms, upper)
     assert e["ignored_while_latched"] >= 1
-    # REARM arms the watchdog again (READY): if the stop takes longer than 50 ms it trips again
-    assert (e["watchdog_trips"], e["state"]) in ((1, "READY"), (2, "SAFE_STOP"))
+    # REARM arms the watchdog again (READY): if the stop takes longer than 50 ms it trips
+    # again; either way the last status on the clean stop says SAFE_STOP
+    assert e["watchdog_trips"] in (1, 2) and e["state"] == "SAFE_STOP"
 
 
-def _safe_stop_after_kill(spawn: Any, tmp: Path) -> tuple[float | None, Any]:
-    """SIGKILL the emulator mid-run -> ms from the last SENSOR the controller can have seen to
-    its first SAFE_STOP command (None if a stall timed it out before the kill)."""
-    emu, ctl = realtime_pair(spawn, tmp, steps_c=100000,
+def test_controller_safe_stop_when_sensor_frames_stop(vcan0: str, spawn: Any,
+                                                      tmp_path: Path) -> None:
+    """SIGKILL the emulator mid-run: the controller sends SAFE_STOP within the bound after the
+    last SENSOR it can have seen, and exits 1 with SENSOR_TIMEOUT."""
+    emu, ctl = realtime_pair(spawn, tmp_path, steps_c=100000,
                              emulator=["--watchdog-ms", "100", "--rt-priority", "60"],
-                             controller=["--sensor-timeout-ms", str(BOUND_MS),
-                                         "--rt-priority", "50"])
+                             controller=["--sensor-timeout-ms", str(BOUND_MS), "--rt-priority", "50"])
     mon = monitor()
     seen: list[RxFrame] = []
     try:
         for _ in range(300):
             wait_for(mon, lambda f: f.arbitration_id == COMMAND_ID, 30, seen, emu, ctl)
-        early = any(decode(f.arbitration_id, f.data).mode is Mode.SAFE_STOP  # type: ignore[union-attr]
-                    for f in seen if f.arbitration_id == COMMAND_ID)
+        early = [f for f in seen if f.arbitration_id == COMMAND_ID
+                 and decode(f.arbitration_id, f.data).mode is Mode.SAFE_STOP]  # type: ignore[union-attr]
+        assert not early, ("the sensor timeout fired while the emulator was running (a SENSOR was "
+                           f"more than {BOUND_MS} ms late):\n{emu.output()}\n{ctl.output()}")
         emu.signal(signal.SIGKILL)
         emu.wait(10)
         stop = wait_for(mon, lambda f: f.arbitration_id == COMMAND_ID and
@@ -271,56 +303,46 @@ def _safe_stop_after_kill(spawn: Any, tmp: Path) -> tuple[float | None, Any]:
                         5, seen, ctl)
     finally:
         mon.close()
-    if early:
-        return None, ctl
     # a SENSOR that arrived after the controller drained its socket in the deciding cycle
     # cannot have been seen: take the last one at least one period before the decision
     last_sensor = max(f.stamp_ns for f in seen
                       if f.arbitration_id == SENSOR_ID and f.stamp_ns <= stop.stamp_ns - MS)
-    return (stop.stamp_ns - last_sensor) / 1e6, ctl
-
-
-def test_controller_safe_stop_when_sensor_frames_stop(vcan0: str, spawn: Any,
-                                                      tmp_path: Path) -> None:
-    for attempt in range(2):
-        tmp = tmp_path / f"a{attempt}"
-        tmp.mkdir()
-        delay_ms, ctl = _safe_stop_after_kill(spawn, tmp)
-        if delay_ms is not None:
-            break
-    assert delay_ms is not None, "the sensor timeout fired before the kill twice (machine stalls)"
-    print(f"last SENSOR -> COMMAND(SAFE_STOP): {delay_ms:.3f} ms (sensor timeout {BOUND_MS} ms)")
+    # the controller's last ordinary COMMAND: the slot after it decided. Its report's lateness
+    # covers the slots it recorded, not the deciding one (the loop ends there), so that slot's
+    # own delay is read from the bus: the gap from the last ordinary COMMAND to the SAFE_STOP.
+    last_run = max(f.stamp_ns for f in seen if f.arbitration_id == COMMAND_ID
+                   and f.stamp_ns < stop.stamp_ns
+                   and decode(f.arbitration_id, f.data).mode is Mode.RUN)  # type: ignore[union-attr]
+    delay_ms = (stop.stamp_ns - last_sensor) / 1e6
+    ran_on_ms = (last_run - last_sensor) / 1e6
+    decision_late_ms = max(0.0, (stop.stamp_ns - last_run) / 1e6 - PERIOD_MS)
+    assert ctl.wait(10) == 1
+    c = report(tmp_path / "c.json")
+    assert c["fault"] == "SENSOR_TIMEOUT" and "sensor timeout" in c["reason"]
+    upper = _upper_ms(c)
+    print(f"last SENSOR -> COMMAND(SAFE_STOP): {delay_ms:.3f} ms (sensor timeout {BOUND_MS} ms); "
+          f"last ordinary COMMAND {ran_on_ms:.3f} ms after it; the deciding slot woke "
+          f"{decision_late_ms:.2f} ms late; bound {upper:.1f} ms + that, from the controller's own "
+          f"worst recorded wake lateness {c['lateness_us']['max'] / 1e3:.2f} ms")
+    # no ordinary command after the deadline, and the stop at the first slot past it
+    assert ran_on_ms <= upper, (ran_on_ms, upper)
     # lower side: the bus monitor cannot know exactly which SENSOR the controller drained last
     # (frames waiting across an overrun), so allow two periods of ambiguity there
-    assert BOUND_MS - 2 <= delay_ms <= BOUND_MS + SLACK_MS, delay_ms
-    assert ctl.wait(10) == 1
-    c = report(tmp / "c.json")
-    assert c["fault"] == "SENSOR_TIMEOUT" and "sensor timeout" in c["reason"]
+    assert BOUND_MS - 2 * PERIOD_MS <= delay_ms <= upper + decision_late_ms, (delay_ms, upper, decision_late_ms)
 
 
-def test_corrupt_replayed_and_spoofed_commands_are_rejected_and_counted(
-        vcan0: str, spawn: Any, tmp_path: Path) -> None:
-    emu, ctl = realtime_pair(spawn, tmp_path, steps_c=3000,
-                             emulator=["--watchdog-ms", "100"],
-                             controller=["--sensor-timeout-ms", "100"])
+def test_corrupt_commands_are_rejected_and_counted(vcan0: str, spawn: Any, tmp_path: Path) -> None:
+    """A few corrupted COMMANDs (under the bad-frame limit): both nodes count them, run on."""
+    emu, ctl = realtime_pair(spawn, tmp_path, steps_c=3000, emulator=STALL_TOLERANT_EMULATOR,
+                             controller=STALL_TOLERANT_CONTROLLER)
     mon = monitor()
     seen: list[RxFrame] = []
     try:
-        real = wait_for(mon, lambda f: f.arbitration_id == COMMAND_ID, 30, seen, emu, ctl)
+        wait_for(mon, lambda f: f.arbitration_id == COMMAND_ID, 30, seen, emu, ctl)
         time.sleep(0.3)
-        for i in range(5):                                   # corrupted CRC
+        for i in range(5):                                   # corrupted CRC, 20 ms apart
             good = wait_for(mon, lambda f: f.arbitration_id == COMMAND_ID, 5, seen)
             assert mon.send(COMMAND_ID, bytes([good.data[0] ^ 0xA5]) + good.data[1:])
-            time.sleep(0.02)
-        for i in range(5):                                   # replayed: a frame just seen, again
-            good = wait_for(mon, lambda f: f.arbitration_id == COMMAND_ID, 5, seen)
-            assert mon.send(COMMAND_ID, good.data)
-            time.sleep(0.02)
-        spoof = decode(real.arbitration_id, real.data)
-        assert isinstance(spoof, Command)
-        for i in range(10):                                  # a second node sending COMMAND
-            r = encode_command(Command(100.0, Mode.RUN, 0, spoof.counter))
-            assert mon.send(r.arbitration_id, r.data)
             time.sleep(0.02)
     finally:
         mon.close()
@@ -330,12 +352,90 @@ def test_corrupt_replayed_and_spoofed_commands_are_rejected_and_counted(
     assert emu.wait(30) == 0, emu.output()
     c, e = report(tmp_path / "c.json"), report(tmp_path / "e.json")
     print("emulator rejected:", e["rejected"], "controller rejected:", c["rejected"])
-    assert e["rejected"].get("BAD_CRC") == 5
-    assert e["rejected"].get("STALE_COUNTER", 0) >= 5
-    assert sum(e["rejected"].values()) >= 5 + 5 + 5
-    # the controller sees COMMAND frames it did not send: every replay and spoof
-    assert c["rejected"].get(FOREIGN_SENDER) == 15 and c["rejected"].get("BAD_CRC") == 5
-    assert c["reason"] == "completed 3000 slots"
+    assert e["rejected"].get("BAD_CRC") == 5 and c["rejected"].get("BAD_CRC") == 5
+    assert c["reason"] == "completed 3000 slots" and e["supervision"] == []
+
+
+def test_replayed_command_stops_the_controller_as_a_second_sender(vcan0: str, spawn: Any,
+                                                                    tmp_path: Path) -> None:
+    """A COMMAND the controller did not send (a replay: a second sender of its stream) stops
+    it at once with the reason; the plant counts the replay and ends latched by the
+    controller's SAFE_STOP."""
+    emu, ctl = realtime_pair(spawn, tmp_path, steps_c=100000, emulator=STALL_TOLERANT_EMULATOR,
+                             controller=STALL_TOLERANT_CONTROLLER)
+    mon = monitor()
+    seen: list[RxFrame] = []
+    try:
+        wait_for(mon, lambda f: f.arbitration_id == COMMAND_ID, 30, seen, emu, ctl)
+        time.sleep(0.2)
+        good = wait_for(mon, lambda f: f.arbitration_id == COMMAND_ID, 5, seen)
+        assert mon.send(COMMAND_ID, good.data)
+        assert ctl.wait(30) == 1, ctl.output()
+    finally:
+        mon.close()
+    time.sleep(0.1)
+    emu.signal(signal.SIGTERM)
+    assert emu.wait(30) == 0, emu.output()
+    c, e = report(tmp_path / "c.json"), report(tmp_path / "e.json")
+    assert c["rejected"].get(FOREIGN_SENDER) == 1 and c["fault"] == "BAD_FRAME_LIMIT"
+    assert "another sender" in c["reason"] and "Traceback" not in ctl.output()
+    assert e["rejected"].get("STALE_COUNTER", 0) >= 1
+    # latched by the controller's SAFE_STOP (fault NONE), or by its watchdog if a stall of the
+    # machine delayed that stop past 100 ms
+    assert e["state"] == "SAFE_STOP" and e["fault"] in ("NONE", "WATCHDOG_TIMEOUT")
+
+
+def test_second_controller_on_the_bus_is_detected(vcan0: str, spawn: Any, tmp_path: Path) -> None:
+    """Issue 16: two `hil control` on one vcan0 with one `hil emulate`: the first to see the
+    other's COMMAND or CONTROLLER_STATUS stops with that reason; the other then stops too
+    (it sees the second sender as well, or the plant that the first one's SAFE_STOP latched):
+    both exit 1, none runs on."""
+    emu = spawn("emulate", "part-a", "--mode", "realtime", "--steps", "0", "--watchdog-ms", "100",
+                "--report", str(tmp_path / "e.json"), name="emulator")
+    ctls = [spawn("control", "part-a", "--no-log", "--mode", "realtime", "--steps", "100000",
+                  "--report", str(tmp_path / f"c{i}.json"), name=f"controller{i}") for i in range(2)]
+    rcs = [c.wait(60) for c in ctls]
+    emu.signal(signal.SIGTERM)
+    assert emu.wait(30) == 0, emu.output()
+    reasons = []
+    for i, rc in enumerate(rcs):
+        c = report(tmp_path / f"c{i}.json")
+        print(f"controller {i}: rc {rc}, {c['reason']}, rejected {c['rejected']}")
+        assert rc == 1 and "Traceback" not in ctls[i].output()
+        reasons.append(c["reason"])
+    # the other one may stop first for another reason (the latched plant; or, when a stall of
+    # the machine outlasts its default 5-period sensor timeout, that)
+    assert any("another sender" in r for r in reasons)
+    e = report(tmp_path / "e.json")
+    assert e["state"] == "SAFE_STOP"
+
+
+def test_flood_of_random_frames_trips_the_bad_frame_limit_on_both_nodes(
+        vcan0: str, spawn: Any, tmp_path: Path) -> None:
+    """Issue 16: random 8-byte payloads on the COMMAND id at about 1 kHz (what `cangen vcan0
+    -I 101 -L 8 -g 1` sends): both nodes latch BAD_FRAME_LIMIT; the controller stops, exit 1."""
+    emu, ctl = realtime_pair(spawn, tmp_path, steps_c=100000, emulator=STALL_TOLERANT_EMULATOR,
+                             controller=STALL_TOLERANT_CONTROLLER)
+    mon = monitor()
+    seen: list[RxFrame] = []
+    rng = np.random.default_rng(16)
+    try:
+        wait_for(mon, lambda f: f.arbitration_id == COMMAND_ID, 30, seen, emu, ctl)
+        time.sleep(0.2)
+        for _ in range(300):
+            mon.send(COMMAND_ID, rng.integers(0, 256, 8, dtype=np.uint8).tobytes())
+            time.sleep(0.001)
+        assert ctl.wait(30) == 1, ctl.output()
+    finally:
+        mon.close()
+    time.sleep(0.1)
+    emu.signal(signal.SIGTERM)
+    assert emu.wait(30) == 0, emu.output()
+    c, e = report(tmp_path / "c.json"), report(tmp_path / "e.json")
+    print("controller:", c["reason"], "| emulator:", e["supervision"])
+    assert c["fault"] == "BAD_FRAME_LIMIT" and "rejected frames within 100 ms" in c["reason"]
+    assert any(t.startswith("BAD_FRAME_LIMIT") for t in e["supervision"])
+    assert e["state"] == "SAFE_STOP"
 
 
 @pytest.fixture
@@ -353,9 +453,14 @@ def test_enobufs_is_counted_and_both_processes_keep_running(tbf: Any, spawn: Any
                                                              tmp_path: Path) -> None:
     # tbf queues up to 3000 bytes (~190 frames, ~240 ms at 100 kbit/s): frames arrive late,
     # so the timeouts are long here; the point is that nothing crashes or stops.
+    # The plant's watchdog (at most 100 ms) trips on frames that late: the controller holds
+    # (--on-actuator-fault wait) and keeps sending; the peer supervision is off (the frames
+    # tbf drops make counter gaps, rejected frames, by the hundred).
+    off = ["--peer-timeout-ms", "0", "--bad-frame-limit", "1000000"]
     emu, ctl = realtime_pair(spawn, tmp_path, steps_c=2000,
-                             emulator=["--watchdog-ms", "100"],
-                             controller=["--sensor-timeout-ms", "2000", "--start-timeout-s", "20"])
+                             emulator=["--watchdog-ms", "100", *off],
+                             controller=["--sensor-timeout-ms", "2000", "--start-timeout-s", "20",
+                                         "--on-actuator-fault", "wait", *off])
     rc = ctl.wait(60)
     time.sleep(0.1)
     emu.signal(signal.SIGTERM)
@@ -378,7 +483,7 @@ def test_enobufs_is_counted_and_both_processes_keep_running(tbf: Any, spawn: Any
 
 def test_demo_over_vcan(vcan0: str, tmp_path: Path) -> None:
     r = subprocess.run([sys.executable, "-m", "hil", "demo", "--mode", "lockstep", "--set",
-                        "duration_s=0.5", "--json", "--keep", str(tmp_path)],
+                        "duration_s=0.5", "--json", "--keep", str(tmp_path)], cwd=tmp_path,
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     doc = json.loads(r.stdout)

@@ -33,7 +33,7 @@ from hil.protocol import (
     NodeState,
     RejectKind,
     Sensor,
-    Status,
+    Heartbeat,
     Truth,
     decode,
     describe_protocol,
@@ -87,14 +87,14 @@ def in_range(lo: float, hi: float) -> st.SearchStrategy[float]:
 
 sensors_in = st.builds(Sensor, in_range(ANGLE_LO, ANGLE_HI), u16, counters)
 commands_in = st.builds(Command, in_range(FORCE_LO, FORCE_HI), st.sampled_from(Mode), u16, counters)
-statuses_in = st.builds(Status, st.sampled_from(Node), st.sampled_from(NodeState),
+statuses_in = st.builds(Heartbeat, st.sampled_from(Node), st.sampled_from(NodeState),
                         st.sampled_from(Fault), u16, counters)
 truths_in = st.builds(Truth, in_range(X1_LO, X1_HI), in_range(X2_LO, X2_HI), counters)
 frames_in = st.one_of(sensors_in, commands_in, statuses_in, truths_in)
 
 sensors_any = st.builds(Sensor, finite, u16, counters)
 commands_any = st.builds(Command, finite, st.sampled_from(Mode), u16, counters)
-statuses_any = st.builds(Status, st.sampled_from(Node), st.sampled_from(NodeState),
+statuses_any = st.builds(Heartbeat, st.sampled_from(Node), st.sampled_from(NodeState),
                          st.sampled_from(Fault), st.integers(0, 10**12), counters)
 truths_any = st.builds(Truth, finite, finite, counters)
 frames_any = st.one_of(sensors_any, commands_any, statuses_any, truths_any)
@@ -153,9 +153,9 @@ EXAMPLES = [
     Command(0.0, Mode.DISABLED, 0, 0),
     Command(500000 * 0.0001, Mode.SAFE_STOP, 65535, 15),
     Command(-10000 * 0.0001, Mode.REARM, 3, 1),
-    Status(Node.PLANT, NodeState.RUNNING, Fault.NONE, 3, 2),
-    Status(Node.CONTROLLER, NodeState.FAULT, Fault.NUMERICAL, 65535, 9),
-    Status(Node.PLANT, NodeState.SAFE_STOP, Fault.WATCHDOG_TIMEOUT, 0, 0),
+    Heartbeat(Node.PLANT, NodeState.RUNNING, Fault.NONE, 3, 2),
+    Heartbeat(Node.CONTROLLER, NodeState.FAULT, Fault.NUMERICAL, 65535, 9),
+    Heartbeat(Node.PLANT, NodeState.SAFE_STOP, Fault.WATCHDOG_TIMEOUT, 0, 0),
     Truth(523599 * 1e-06, -125000 * 1e-05, 3),
     Truth(-8000000 * 1e-06, 8000000 * 1e-05, 15),
 ]
@@ -172,8 +172,8 @@ def test_round_trip_examples(frame: Frame) -> None:
 
 
 def test_status_node_follows_the_id() -> None:
-    p = encode_status(Status(Node.PLANT, NodeState.READY, Fault.NONE, 0, 0))
-    c = encode_status(Status(Node.CONTROLLER, NodeState.READY, Fault.NONE, 0, 0))
+    p = encode_status(Heartbeat(Node.PLANT, NodeState.READY, Fault.NONE, 0, 0))
+    c = encode_status(Heartbeat(Node.CONTROLLER, NodeState.READY, Fault.NONE, 0, 0))
     assert (p.arbitration_id, c.arbitration_id) == (PLANT_STATUS_ID, CONTROLLER_STATUS_ID)
     assert decode(*p[:2]).node is Node.PLANT  # type: ignore[union-attr]
     assert decode(*c[:2]).node is Node.CONTROLLER  # type: ignore[union-attr]
@@ -201,8 +201,8 @@ def test_round_trip_is_exact_for_ints_and_quantises_floats(frame: Frame) -> None
         assert isinstance(back, Command)
         assert (back.mode, back.cycle) == (frame.mode, frame.cycle)
         assert bits(back.force_n) == bits(quantise_force(frame.force_n))
-    elif isinstance(frame, Status):
-        assert isinstance(back, Status)
+    elif isinstance(frame, Heartbeat):
+        assert isinstance(back, Heartbeat)
         assert (back.node, back.state, back.fault) == (frame.node, frame.state, frame.fault)
         assert back.rejected == min(frame.rejected, 0xFFFF)
     else:
@@ -217,6 +217,7 @@ def test_round_trip_is_exact_for_ints_and_quantises_floats(frame: Frame) -> None
 @settings(max_examples=3000)
 @given(st.one_of(known_ids, st.integers(-2, 0x800), st.integers(-2**70, 2**70)),
        st.binary(min_size=0, max_size=12))
+@pytest.mark.slow
 def test_fuzz_decode_raises_only_protocol_error(arbitration_id: int, data: bytes) -> None:
     try:
         frame = decode(arbitration_id, data)
@@ -355,10 +356,10 @@ def test_truth_clamps_each_signal() -> None:
 
 
 def test_rejected_count_saturates_and_reports() -> None:
-    res = encode_status(Status(Node.PLANT, NodeState.RUNNING, Fault.NONE, 70_000, 0))
+    res = encode_status(Heartbeat(Node.PLANT, NodeState.RUNNING, Fault.NONE, 70_000, 0))
     assert res.clamped == ("rejected",)
     assert decode(*res[:2]).rejected == 0xFFFF  # type: ignore[union-attr]
-    assert encode_status(Status(Node.PLANT, NodeState.RUNNING, Fault.NONE, 0xFFFF, 0)).clamped == ()
+    assert encode_status(Heartbeat(Node.PLANT, NodeState.RUNNING, Fault.NONE, 0xFFFF, 0)).clamped == ()
 
 
 @given(frames_in)
@@ -386,10 +387,10 @@ def test_non_finite_values_are_refused_at_construction(bad: float) -> None:
     (lambda: Sensor(0.0, 0, 16), "counter"),
     (lambda: Command(0.0, 1, 0, 0), "mode"),  # type: ignore[arg-type]
     (lambda: Command(0.0, Mode.RUN, 70000, 0), "cycle"),
-    (lambda: Status(Node.PLANT, NodeState.INIT, Fault.NONE, -1, 0), "rejected"),
-    (lambda: Status(Node.PLANT, 1, Fault.NONE, 0, 0), "state"),  # type: ignore[arg-type]
-    (lambda: Status(Node.PLANT, NodeState.INIT, 0, 0, 0), "fault"),  # type: ignore[arg-type]
-    (lambda: Status(0, NodeState.INIT, Fault.NONE, 0, 0), "node"),  # type: ignore[arg-type]
+    (lambda: Heartbeat(Node.PLANT, NodeState.INIT, Fault.NONE, -1, 0), "rejected"),
+    (lambda: Heartbeat(Node.PLANT, 1, Fault.NONE, 0, 0), "state"),  # type: ignore[arg-type]
+    (lambda: Heartbeat(Node.PLANT, NodeState.INIT, 0, 0, 0), "fault"),  # type: ignore[arg-type]
+    (lambda: Heartbeat(0, NodeState.INIT, Fault.NONE, 0, 0), "node"),  # type: ignore[arg-type]
 ])
 def test_validation_names_the_field(make: object, field: str) -> None:
     with pytest.raises(ValueError, match=field):
@@ -427,6 +428,7 @@ def test_quantise_is_monotone_on_a_grid() -> None:
 
 # ---------------------------------------------------------------------------------- cantools
 
+@pytest.mark.slow
 @settings(max_examples=1000)
 @given(frames_in)
 def test_fast_path_agrees_with_cantools_bit_for_bit(frame: Frame) -> None:

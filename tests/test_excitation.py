@@ -86,6 +86,7 @@ def test_fade_switches_the_excitation_off_near_the_limit():
     assert 0.0 < fade(0.9, 1.0) < 1.0 and fade(5.0, None) == 1.0
 
 
+@pytest.mark.slow
 def test_excite_run_is_stable_covers_the_region_and_logs_the_applied_force():
     sc = load_scenario("excite", ["duration_s=3"])
     ctl = make_controller(sc)

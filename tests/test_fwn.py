@@ -134,10 +134,27 @@ def test_paper_structure_model_has_the_papers_structure_and_fits():
     assert pv["rms_f"] < 0.02 * pv["range_f"] and pv["rms_g"] < 0.02 * pv["range_g"]
 
 
-def test_shipped_default_model_was_trained_and_validated():
-    """The default model comes from hil excite + hil train; its validation is in the file."""
-    pv = load_model().provenance
+def test_shipped_default_model_approximates_f_and_g_over_the_region():
+    """Re-evaluate the shipped model against the true f, g of the nominal pendulum on a grid over
+    the operating region (independently of the numbers the file states about itself), and check
+    that what it states is what it does."""
+    from offline_training.pipeline import REGION
+    from plant_emulator.pendulum import PendulumParams, f_g
+
+    m = load_model()
+    axes = [np.linspace(lo, hi, 61) for lo, hi in REGION]
+    X = np.array(np.meshgrid(*axes, indexing="ij")).reshape(2, -1).T
+    truth = np.array([f_g(x1, x2, 0.0, PendulumParams()) for x1, x2 in X])
+    f_hat, g_hat = evaluate(m.f, X), evaluate(m.g, X)
+    f_range, g_range = np.ptp(truth[:, 0]), np.ptp(truth[:, 1])
+    f_rms = float(np.sqrt(np.mean((f_hat - truth[:, 0]) ** 2)))
+    g_rms = float(np.sqrt(np.mean((g_hat - truth[:, 1]) ** 2)))
+    assert f_rms <= 0.005 * f_range and g_rms <= 0.005 * g_range, (f_rms, g_rms)
+    assert g_hat.min() >= 0.5                                # g > 0.6 everywhere there; g_hat too
+    pv = m.provenance
     mt = pv["metrics"]
     assert pv["made_by"].startswith("hil train") and mt["truth_known"]
-    assert mt["f_rms_valid"] <= 0.02 * mt["f_range_region"] and mt["g_rms_valid"] <= 0.02 * mt["g_range_region"]
-    assert mt["g_hat_positive"]
+    assert mt["f_range_region"] == pytest.approx(f_range, rel=1e-9)
+    assert mt["g_hat_min_region"] == pytest.approx(float(g_hat.min()), rel=1e-9)
+    assert mt["f_rms_region_all"] == pytest.approx(f_rms, rel=1e-9)
+    assert mt["g_rms_region_all"] == pytest.approx(g_rms, rel=1e-9)

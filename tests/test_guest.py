@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -32,23 +33,34 @@ guest_only = pytest.mark.skipif(
 )
 
 
+@pytest.mark.slow
 @pytest.mark.vcan
-@pytest.mark.skipif(not vcan_available(), reason="no vcan0 on this kernel (run inside hil/guest/vcan-guest)")
-def test_vcan0_send_receive() -> None:
-    can = pytest.importorskip("can")
-    with can.Bus(interface="socketcan", channel="vcan0") as rx, can.Bus(
-        interface="socketcan", channel="vcan0"
-    ) as tx:
-        tx.send(can.Message(arbitration_id=0x321, data=b"\xde\xad\xbe\xef", is_extended_id=False))
-        msg = rx.recv(timeout=2.0)
-    assert msg is not None
-    assert msg.arbitration_id == 0x321
-    assert bytes(msg.data) == b"\xde\xad\xbe\xef"
+def test_guest_vcan0_is_set_up_as_documented_and_carries_the_benchs_frames(vcan0: str) -> None:
+    """The guest's side of the contract (hil/guest/README.md): vcan0 up with txqueuelen 1000,
+    rmem_max 8 MiB so hil.transport can raise SO_RCVBUF, and hil's own transport and codec
+    work across two sockets on it."""
+    from hil.protocol import SENSOR_ID, Sensor, decode, encode_sensor
+    from hil.transport import DEFAULT_RCVBUF, BusSpec, open_bus
 
-    details = subprocess.run(
-        ["ip", "-details", "link", "show", "vcan0"], capture_output=True, text=True, check=True
-    ).stdout
+    details = subprocess.run(["ip", "-details", "link", "show", vcan0], capture_output=True, text=True,
+                             check=True).stdout
     assert re.search(r"^\s+vcan\b", details, re.MULTILINE), details  # the "vcan ..." kind line
+    if os.environ.get("HIL_GUEST") == "uml":
+        assert Path(f"/sys/class/net/{vcan0}/tx_queue_len").read_text().strip() == "1000"
+        assert int(Path("/proc/sys/net/core/rmem_max").read_text()) == 8 * 1024 * 1024
+    rx, tx = open_bus(BusSpec("socketcan", vcan0)), open_bus(BusSpec("socketcan", vcan0))
+    try:
+        if os.environ.get("HIL_GUEST") == "uml":
+            assert rx.rcvbuf_bytes is not None and rx.rcvbuf_bytes >= DEFAULT_RCVBUF  # the kernel doubles it
+        frame = encode_sensor(Sensor(0.25, 7, 3))
+        assert tx.send(*frame[:2])
+        got = rx.recv(2.0)
+    finally:
+        rx.close()
+        tx.close()
+    assert got is not None and got.arbitration_id == SENSOR_ID and got.stamp_ns > 0
+    sensor = decode(got.arbitration_id, got.data)
+    assert isinstance(sensor, Sensor) and (sensor.angle_rad, sensor.sample, sensor.counter) == (0.25, 7, 3)
 
 
 def test_script_is_executable() -> None:
@@ -84,6 +96,33 @@ def test_guest_send_receive_and_status() -> None:
         check=False,
     ).returncode
     assert status == 3
+
+
+# Boots the guest like the vcan tests do (about 3 s), where those boot it.
+boots_guest = pytest.mark.skipif(
+    os.path.exists("/sys/class/net/vcan0") or os.environ.get("HIL_GUEST") == "uml"
+    or os.environ.get("HIL_VCAN_GUEST", "1") == "0",
+    reason="the vcan guest is not used here (vcan0 on the host, inside the guest, or HIL_VCAN_GUEST=0)")
+
+
+@pytest.mark.slow
+@boots_guest
+def test_a_venv_under_tmp_is_visible_in_the_guest(request: pytest.FixtureRequest) -> None:
+    """The guest mounts a fresh tmpfs on /tmp; a venv there must still run (issue 15, item 5)."""
+    import venv
+
+    import shutil
+    import tempfile
+
+    root = Path(tempfile.mkdtemp(prefix="hil-venv-", dir="/tmp"))
+    request.addfinalizer(lambda: shutil.rmtree(root, ignore_errors=True))
+    venv.create(root / "v", with_pip=False)
+    py = root / "v" / "bin" / "python"
+    proc = subprocess.run([str(script_path()), str(py), "-c", "import sys; print(sys.prefix)"],
+                          capture_output=True, text=True, timeout=600, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == f"{root / 'v'}\n"
+    assert "replaces with a fresh tmpfs: mounting" in proc.stderr
 
 
 @guest_only

@@ -213,8 +213,10 @@ def test_events(log):
     assert len(ev) == 1 and ev[0].kind == "SENSOR_TIMEOUT" and ev[0].cycle == 2950 and ev[0].code == 2
 
 
-def test_read_cycles_is_fast(tmp_path):
-    """20 000 cycles well under 1 s (the offline-training engineer builds datasets from it)."""
+@pytest.mark.slow
+def test_read_cycles_of_a_20_s_run(tmp_path):
+    """20 000 cycles read back exactly, within the size goal, in small chunks (its speed is
+    measured in bench/bench_logs.py, not asserted here)."""
     from hil.config import load_scenario, make_controller
     from hil.lockstep import run_case
     from controller.model_file import load_model, model_to_dict
@@ -225,10 +227,8 @@ def test_read_cycles_is_fast(tmp_path):
     with Recorder(p, config_doc=sc.raw, model_doc=model_to_dict(load_model(None)), controller_kind="afwnc",
                   n_theta_f=5, n_theta_g=5, on_full="block") as rec:
         run = run_case(sc, sc.cases[0], make_controller(sc), sink=rec.cycle)
-    t0 = time.perf_counter()
     cols = read_cycles(p)
-    dt = time.perf_counter() - t0
-    assert len(cols["cycle"]) == 20000 and dt < 0.5, dt
+    assert len(cols["cycle"]) == 20000
     assert np.array_equal(cols["u_n"], [d.u_n for d in run.diagnostics])
     assert np.array_equal(cols["x1_rad"], run.x[:, 0])
     per_cycle = p.stat().st_size / 20000
@@ -249,25 +249,29 @@ def test_recorder_never_blocks_and_counts_drops(tmp_path, monkeypatch, records):
     from controller.model_file import load_model, model_to_dict
     from logs.mcapwriter import McapWriter as Writer
 
-    real_add = Writer.add_message
+    import threading
 
-    def slow_add(self, *a, **k):
-        time.sleep(0.005)
+    real_add = Writer.add_message
+    release = threading.Event()
+
+    def stalled_add(self, *a, **k):
+        release.wait()                       # the writer is stuck until the control side is done
         return real_add(self, *a, **k)
 
-    monkeypatch.setattr(Writer, "add_message", slow_add)
+    monkeypatch.setattr(Writer, "add_message", stalled_add)
     p = tmp_path / "slow.mcap"
     rec = recmod.Recorder(p, config_doc={"name": "t"}, model_doc=model_to_dict(load_model(None)),
                           controller_kind="afwnc", n_theta_f=N_F, n_theta_g=N_G, queue_size=100)
-    took = []
-    for r in records[:1000]:
-        t0 = time.perf_counter()
-        rec.cycle(r)
-        took.append(time.perf_counter() - t0)
+    control = threading.Thread(target=lambda: [rec.cycle(r) for r in records[:1000]])
+    control.start()
+    control.join(60)                         # a deadlock detector, not a timing bound
+    stuck = control.is_alive()
+    release.set()
+    control.join()
+    assert not stuck, "Recorder.cycle() blocked while the writer was stalled"
     st = rec.close()
-    # waiting for a 5 ms-per-message writer would take seconds; queue puts take microseconds
-    assert sum(took) < 0.5 and float(np.median(took)) < 50e-6, (sum(took), float(np.median(took)))
-    assert st.dropped_cycles > 0 and st.cycles_written + st.dropped_cycles == 1000
+    # the queue holds 100: with the writer stuck, at least 1000 - 100 - 1 (in the writer's hands) dropped
+    assert st.dropped_cycles >= 899 and st.cycles_written + st.dropped_cycles == 1000
     info = read_run_info(p)
     assert info.end is not None and int(info.end["dropped_cycles"]) == st.dropped_cycles
     cols = read_cycles(p)
@@ -395,9 +399,13 @@ def test_sim_rerun_live_to_file(tmp_path, capsys):
 
 
 def _start_long_sim(path: Path) -> subprocess.Popen:
+    # SIGINT at its default in the child: a suite started in the background by a
+    # non-interactive shell inherits SIGINT ignored, and Python keeps an ignored SIGINT ignored
+    # (the run then went on to its end and exited 0)
     return subprocess.Popen([sys.executable, "-m", "hil", "sim", "part-a", "--set", "duration_s=600",
                              "--set", 'cases=[{name="long", x0=[0.5, 0.0]}]', "--log", str(path)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def _wait_for_chunks(path: Path, proc: subprocess.Popen, n_bytes: int = 600_000, timeout: float = 60) -> None:
@@ -411,6 +419,7 @@ def _wait_for_chunks(path: Path, proc: subprocess.Popen, n_bytes: int = 600_000,
     raise AssertionError("the run wrote no chunks in time")
 
 
+@pytest.mark.slow
 def test_sigkill_leaves_a_log_readable_to_its_last_chunk(tmp_path, capsys):
     p = tmp_path / "killed.mcap"
     proc = _start_long_sim(p)
@@ -434,6 +443,7 @@ def test_sigkill_leaves_a_log_readable_to_its_last_chunk(tmp_path, capsys):
     assert f"bit-identical: {n} of {n} cycles" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_sigterm_and_sigint_finalise_the_log(tmp_path, capsys, sig):
     p = tmp_path / "stopped.mcap"
@@ -538,7 +548,7 @@ def test_writer_failure_never_reaches_the_control_thread(tmp_path, monkeypatch, 
                    n_theta_f=N_F, n_theta_g=N_G, on_full="block")
     for r in records[:500]:
         rec.cycle(r)
-    with pytest.raises(LogError, match="log writer failed"):
+    with pytest.raises(LogError, match="logging stopped after 100 cycles"):
         rec.close()
     st = rec.stats()
     assert st.cycles_written == 100 and st.dropped_cycles == 400 and "No space" in (st.error or "")

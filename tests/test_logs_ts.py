@@ -19,6 +19,8 @@ import pytest
 from logs.reader import read_cycles
 from logs.testing import bench_frames, synthetic_records, write_log
 
+pytestmark = pytest.mark.slow   # the TypeScript MCAP reader under node
+
 TS = Path(__file__).resolve().parent / "mcap_ts"
 N_F, N_G = 5, 4
 

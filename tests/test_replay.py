@@ -27,6 +27,77 @@ def test_golden_log_replays_bit_identically(capsys):
     out = capsys.readouterr()
     assert rc == 0, out.out + out.err
     assert "bit-identical: 2000 of 2000 cycles" in out.out
+    assert "observer design: the log's" in out.out
+
+
+@pytest.mark.slow
+def test_golden_log_replays_bit_identically_with_other_blas_kernels():
+    """The observer design (P of (15), expm) comes from OpenBLAS, whose kernels are chosen per CPU
+    and differ in the last bits (Haswell and Prescott kernels differ in P here): replay runs the
+    design the log carries, so another CPU's kernels still replay bit for bit."""
+    import os
+    import subprocess
+    import sys
+
+    for core in ("Prescott", "Haswell"):
+        r = subprocess.run([sys.executable, "-m", "hil", "replay", "--json", str(GOLDEN)], capture_output=True,
+                           text=True, env=dict(os.environ, OPENBLAS_CORETYPE=core))
+        assert r.returncode == 0, r.stdout + r.stderr
+        d = json.loads(r.stdout)
+        assert d["identical"] and d["design_from_log"] and d["cycles_compared"] == 2000, d
+
+
+def _record_with_design(path: Path, design) -> None:
+    from controller.model_file import load_model, model_to_dict
+    from controller.observer import design_to_dict
+    from hil.config import load_scenario, make_controller
+    from hil.lockstep import run_case
+    from logs.recorder import Recorder, theta_widths
+
+    sc = load_scenario("part-a", ["duration_s=0.5"])
+    ctl = make_controller(sc, None, design)
+    n_f, n_g = theta_widths(ctl, float(sc.cases[0].x0[0]))
+    with Recorder(path, config_doc=sc.raw, model_doc=model_to_dict(load_model(None)), controller_kind="afwnc",
+                  design_doc=design_to_dict(ctl.obs), n_theta_f=n_f, n_theta_g=n_g, on_full="block") as rec:
+        run_case(sc, sc.cases[0], ctl, sink=rec.cycle)
+
+
+def test_replay_runs_the_logged_design_and_reports_a_fresh_one_that_differs(tmp_path, capsys):
+    """A run whose design came out 1 ulp different (as on another CPU) replays bit-identically
+    with the design it carries, and the report says that a fresh design here differs."""
+    import dataclasses
+
+    from controller.observer import design_for
+    from hil.config import load_scenario
+
+    here = design_for(load_scenario("part-a").controller.params)
+    other = dataclasses.replace(here, P=((np.nextafter(here.P[0][0], np.inf), here.P[0][1]), here.P[1]),
+                                bp=(np.nextafter(here.bp[0], -np.inf), here.bp[1]))
+    p = tmp_path / "other-cpu.mcap"
+    _record_with_design(p, other)
+    capsys.readouterr()
+    assert hil_main(["replay", "--json", str(p)]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["identical"] and d["design_from_log"] and d["fresh_design_differs"] == ["P", "bp"]
+    assert hil_main(["replay", str(p)]) == 0
+    assert "a fresh design on this machine differs in P, bp" in capsys.readouterr().out
+    # the same cycles without the design (as in an old log): a fresh design here is used, and the
+    # replay differs, first in s = B^T P e (where bp enters)
+    from logs.reader import read_run_info
+    from logs.recorder import Recorder
+    from logs.testing import columns_to_records
+
+    info = read_run_info(p)
+    bare = tmp_path / "no-design.mcap"
+    with Recorder(bare, config_doc=info.config_doc, model_doc=info.model_doc, controller_kind="afwnc",
+                  n_theta_f=info.n_theta_f, n_theta_g=info.n_theta_g, on_full="block") as rec:
+        for r in columns_to_records(read_cycles(p)):
+            rec.cycle(r)
+    capsys.readouterr()
+    assert hil_main(["replay", "--json", str(bare)]) == 1
+    d = json.loads(capsys.readouterr().out)
+    assert not d["design_from_log"] and d["fresh_design_differs"] is None
+    assert d["first_difference"]["field"] in ("u_a", "s", "u_n"), d["first_difference"]
 
 
 @pytest.fixture(scope="module")
@@ -124,6 +195,7 @@ def test_replay_with_a_model_file(fresh, tmp_path, capsys):
     assert hil_main(["replay", str(fresh), "--model", str(other)]) == 1
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("block,cycle", [(100, 2500), (100, 1600), (7, 13)])
 def test_replay_streams_in_batches(fresh, tmp_path, capsys, monkeypatch, block, cycle):
     """Replay reads the log in batches (bounded memory): differences and gaps are found at the

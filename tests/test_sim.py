@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from hil.config import load_scenario, make_controller, scenario_names
-from hil.lockstep import IDEAL_LINK, run_case
+from hil.drives import IDEAL_LINK
+from hil.lockstep import run_case
 
 
 def hil(*args, cwd=None):
@@ -29,7 +30,10 @@ def test_codec_link_quantises_but_changes_little():
     b = run_case(sc, sc.cases[0], make_controller(sc), link=IDEAL_LINK)
     assert not np.array_equal(a.u, b.u)
     assert np.max(np.abs(a.x[:, 0] - b.x[:, 0])) < 1e-4   # rad; near rest the encoder count dithers
-    assert a.metrics.ise_20s is None and abs(a.metrics.iae_10s or 0) == 0
+    # a 2 s run has no 10 s or 20 s indices; the ones it has barely move with the quantisation
+    assert (a.metrics.ise_10s, a.metrics.iae_10s, a.metrics.ise_20s, a.metrics.iae_20s) == (None,) * 4
+    assert a.metrics.max_abs_u == pytest.approx(b.metrics.max_abs_u, rel=1e-3)
+    assert a.metrics.settling_time_s == pytest.approx(b.metrics.settling_time_s, abs=0.005)
 
 
 # Regression on Part A from [pi/6, 0].  The run is deterministic, so on one platform the
@@ -41,6 +45,7 @@ PART_A = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("limit", [None, 50.0])
 def test_part_a_numbers(limit):
     sets = [] if limit is None else [f"controller.force_limit_n={limit}"]
@@ -52,6 +57,7 @@ def test_part_a_numbers(limit):
     assert m.ise_10s <= goal[0] and m.iae_10s <= goal[1]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["part-a-varying", "part-b", "fig-3"])
 def test_other_scenarios_bounded_and_converging(name):
     sc = load_scenario(name, ["duration_s=10"])
@@ -76,7 +82,8 @@ def test_sim_json_output_shape():
     doc = json.loads(r.stdout)
     case = doc["cases"][0]
     assert set(case) == {"name", "x0", "ise_10s", "iae_10s", "ise_20s", "iae_20s", "max_abs_u",
-                         "settling_time_s"}
+                         "settling_time_s", "status", "status_detail"}
+    assert case["status"] == "stable" and doc["ok"] is True
     assert case["x0"] == [pytest.approx(np.pi / 6), 0.0] and case["ise_10s"] is None
 
 

@@ -96,6 +96,7 @@ def test_ols_recovers_exactly_the_known_terms_of_a_dense_problem():
     assert res.err_sum == pytest.approx(1.0, abs=1e-12)
 
 
+@pytest.mark.slow
 def test_ols_recovers_exactly_the_known_wavelets_of_f_and_g(samples):
     x, u = samples
     scale = (1.0, 10.0)

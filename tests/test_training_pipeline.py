@@ -25,6 +25,8 @@ from offline_training.dataset import (
 from offline_training.pipeline import TrainConfig, nice_ceil, plot, report, train, true_fg, truth_params
 from offline_training.refine import RefineOptions
 
+pytestmark = pytest.mark.slow   # end-to-end training from logs
+
 SHORT = ["duration_s=3"]
 
 
@@ -103,6 +105,16 @@ def test_mcap_logs_give_the_same_dataset(tmp_path, excite_runs, data):
     assert from_logs.method == "truth" and from_logs.plant == data.plant
     for name in ("x", "u", "xdot2", "t_s", "validation"):
         assert np.array_equal(getattr(from_logs, name), getattr(data, name)), name
+    # the same logs read on the sweep's local pool, one task per log: the same dataset
+    from hil.studies.executors import LocalPool, map_ordered
+    pool = LocalPool(2)
+    try:
+        pooled = dataset_from_logs(paths, map_fn=lambda fn, items: map_ordered(pool, fn, items))
+    finally:
+        pool.close()
+    assert pooled.sources == from_logs.sources and pooled.plant == from_logs.plant
+    for name in ("x", "u", "xdot2", "t_s", "validation", "segment"):
+        assert np.array_equal(getattr(pooled, name), getattr(from_logs, name)), name
 
 
 def test_npz_round_trip(tmp_path, data):

@@ -19,6 +19,8 @@ from offline_training.refine import (
     rms,
 )
 
+pytestmark = pytest.mark.slow   # EKF/RLS refinement on a trained lattice
+
 SCALE = (1.0, 10.0)
 
 

@@ -15,13 +15,13 @@ in a private network namespace over udp_multicast, as 'hil demo' does.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+from hil.commands import add_actuator_argument
 from hil.errors import HilError
 
 HELP = "run AFWNC, HAFC and AFNC on the paper's scenarios; write report.md, results.json, figures"
@@ -35,7 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     mode.add_argument("--bus", metavar="INTERFACE:CHANNEL",
                       help="run over CAN: a python-can INTERFACE:CHANNEL (e.g. socketcan:vcan0) or auto")
     p.add_argument("--out", metavar="DIR", default="runs/compare", help="output directory (default: %(default)s)")
-    p.add_argument("--json", action="store_true", help="print the results.json object on stdout")
+    p.add_argument("--json", action="store_true", help="print the results.json object on stdout (no progress lines)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines (one per finished run, on stderr)")
     p.add_argument("--controller", metavar="KIND", action="append", choices=KINDS,
                    help=f"compare only these ({', '.join(KINDS)}; repeatable; default: all three)")
     p.add_argument("--scenario", metavar="NAME", action="append", choices=SCENARIOS,
@@ -45,15 +46,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force-limit", metavar="N", type=float, default=DEFAULT_FORCE_LIMIT_N,
                    help="the actuator limit of the limited runs (default: %(default)s N)")
     p.add_argument("--jobs", metavar="N", type=int, default=2, help="worker processes (default: %(default)s)")
+    add_actuator_argument(p)
     p.add_argument("--model", metavar="FILE", help="model file for all three controllers (default: shipped)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value in every scenario, e.g. --set controller.hafc.alpha=1 "
                         "(compare itself sets controller.kind and controller.force_limit_n)")
-
-
-def bus_runner_available() -> bool:
-    """Whether the CAN bus runner (hil.bench.run_pair, issue 3) is part of this build."""
-    return importlib.util.find_spec("hil.bench") is not None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -61,9 +58,6 @@ def run(args: argparse.Namespace) -> int:
 
     bus = None
     if args.bus is not None:
-        if not bus_runner_available():
-            raise HilError("--bus: running the comparison over CAN is not available yet (the bus runner "
-                           "of issue 3 is still being built); use --lockstep")
         from hil.transport import resolve_bus
 
         bus = str(resolve_bus(args.bus).spec)   # TransportError (exit 2) names what is missing
@@ -77,12 +71,18 @@ def run(args: argparse.Namespace) -> int:
         from controller.model_file import load_model
 
         load_model(args.model)   # a bad model file stops here, before any run
+    from hil.commands._paths import output_dir
+    output_dir(args.out, "--out")         # before the runs, not after them
     kinds = tuple(dict.fromkeys(args.controller or compare.KINDS))
     scenarios = tuple(dict.fromkeys(args.scenario or compare.SCENARIOS))
     out = Path(args.out)
     t0 = time.perf_counter()
-    tasks = compare.make_tasks(kinds, scenarios, (None, args.force_limit), args.overrides, args.model,
+    overrides = list(args.overrides) + ([f"actuator.kind={args.actuator!r}"] if args.actuator else [])
+    tasks = compare.make_tasks(kinds, scenarios, (None, args.force_limit), overrides, args.model,
                                args.duration)
+    from hil.lockstep import check_memory
+    for name in scenarios:       # a duration too long to hold stops here, not in a worker
+        check_memory(compare.scenario_for(next(t for t in tasks if t.scenario == name)))
     total = len(tasks)
     done = [0]
 
@@ -94,22 +94,27 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
 
     if bus is None:
-        results = compare.run_tasks(tasks, args.jobs, None if args.json else progress)
+        quiet = args.json or args.quiet
+        results = compare.run_tasks(tasks, args.jobs, None if quiet else progress)
     else:
         results = []
         with tempfile.TemporaryDirectory(prefix="hil-compare-") as tmp:
             for i, task in enumerate(tasks):
                 results.append(compare.run_task_bus(task, bus, Path(tmp) / f"run{i:02d}"))
-                if not args.json:
+                if not (args.json or args.quiet):
                     progress(results[-1])
     wall = time.perf_counter() - t0
     summary = compare.summarise(results, kinds, args.overrides, args.model, wall,
                                 args.jobs if bus is None else 1, args.force_limit, bus)
-    paths = compare.write_outputs(results, summary, out)
+    try:
+        paths = compare.write_outputs(results, summary, out)
+    except OSError as e:
+        raise HilError(f"--out {out}: could not write {e.filename or 'the results'}: {e.strerror or e}") from None
     if args.json:
         print(json.dumps(summary))
         return 0
-    print(f"\nwrote {', '.join(str(p) for p in paths[:2])} and {len(paths) - 2} figures; "
-          f"{total} runs in {wall:.1f} s", file=sys.stderr)
+    if not args.quiet:
+        print(f"\nwrote {', '.join(str(p) for p in paths[:2])} and {len(paths) - 2} figures; "
+              f"{total} runs in {wall:.1f} s", file=sys.stderr)
     print((out / "report.md").read_text().split("## Table 3 extended")[0])
     return 0

@@ -18,10 +18,18 @@ Modes:
             setup and disabled in the loop.
 
 Sensor timeout: no valid SENSOR for --sensor-timeout-ms (default 5 periods capped at 100 ms;
-1 s in lockstep) -> SAFE_STOP commands are sent and the run ends (exit 1). SIGINT/SIGTERM
-stop cleanly: SAFE_STOP is sent and the summary printed. A real-time run that completes
-also ends with SAFE_STOP (a commanded stop, fault NONE).
+1 s in lockstep) -> SAFE_STOP commands are sent and the run ends (exit 1). The same for the
+plant's heartbeat (--peer-timeout-ms, fault HEARTBEAT_TIMEOUT), too many rejected frames or
+a second controller on the bus (--bad-frame-limit, fault BAD_FRAME_LIMIT), and the actuator
+reporting a safe state or a fault (fault ACTUATOR_FAULT: adaptation frozen; or, with
+--on-actuator-fault wait, held until SIGUSR1 re-arms it). Each is said at once and recorded
+in the log as an event. SIGINT/SIGTERM stop cleanly: SAFE_STOP is sent and the summary
+printed. A real-time run that completes also ends with SAFE_STOP (a commanded stop, fault
+NONE). Real time starts by dropping what the socket buffered before the loop was ready, and
+judges a sample's freshness by its bus arrival stamp.
 
+While it runs, a progress line on stderr gives the cycles done and the lateness so far (about
+once a second on a terminal, every 2 s into a file; --quiet: none).
 At exit it prints the timing summary: lateness min/median/p99/p99.9/max, compute time,
 sensor-to-command latency, overruns, and frames rejected by kind.
 Recording (logs/): every run is recorded to MCAP unless --no-log: each cycle (timing,
@@ -33,14 +41,17 @@ and the run's fault as an event.  Default file runs/YYYYmmdd-HHMMSS-{scenario}-{
 serve serves the web viewer on 127.0.0.1, --rerun URL connects to a running one, --rerun
 FILE.rrd writes the stream to a file.
 
-Exit status: 0 = completed or stopped cleanly, 1 = sensor timeout / no plant, 2 =
-configuration, bus or real-time setup error (nothing was sent).
+Exit status: 0 = completed or stopped cleanly, 1 = a fault above / no plant, 2 =
+configuration, bus or real-time setup error (nothing was sent).  A log that cannot be
+written during the run (disk full) never stops the loop: a warning at once, the run goes
+on, the summary ends with LOGGING STOPPED and its "log_error" says what was kept and lost.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 from pathlib import Path
 
 from hil.commands import add_scenario_arguments, scenario_overrides
@@ -51,12 +62,15 @@ from hil.commands._bench import (
     add_output_arguments,
     add_rt_arguments,
     add_steps_argument,
+    add_supervision_arguments,
     check_output_paths,
+    enter_realtime,
     open_transport,
     period_ns_of,
     positive_ms,
     rt_options,
     say,
+    supervision,
     timeout_ns,
     write_outputs,
 )
@@ -80,7 +94,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(0 <= F < 1; default %(default)s)")
     p.add_argument("--case", type=int, default=0, metavar="N",
                    help="the scenario case the plant runs (recorded in the log; default 0)")
+    g = p.add_argument_group("CiA 402 (--actuator cia402)")
+    g.add_argument("--heartbeat-consumer-ms", type=int, metavar="MS",
+                   help="the drive's heartbeat consumer time 0x1016 for this controller: no "
+                        "heartbeat for MS -> the drive faults and ramps the torque to zero "
+                        "(default 1000 in lockstep, 50 in real time; heartbeats every 10 ms)")
+    g.add_argument("--rearm", action="store_true",
+                   help="a drive found in Fault at bring-up gets a fault reset (controlword bit 7); "
+                        "without it the bring-up stops with the drive's error code")
+    p.add_argument("--on-actuator-fault", choices=("stop", "wait"), default="stop",
+                   help="when the actuator reports a safe state or a fault: stop = freeze the "
+                        "adaptation, send the safe set-point and end the run (exit 1) with the "
+                        "reason; wait = freeze and send the safe set-point until SIGUSR1 asks for "
+                        "an explicit re-arm, then control again (default: %(default)s)")
+    add_supervision_arguments(p, "plant")
     add_output_arguments(p)
+    p.add_argument("--quiet", action="store_true", help="no progress line (cycles done, lateness so far) on stderr")
     add_log_arguments(p, "record to FILE.mcap (default: runs/<time>-<scenario>-<case>.mcap)")
     add_rerun_arguments(p)
     add_rt_arguments(p)
@@ -89,9 +118,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from controller.model_file import load_model
     from hil.config import load_scenario, make_controller
+    from hil.drives import controller_drive
+    from hil.errors import LogError
     from hil.nodes import controller as cn
-    from hil.nodes.common import RunMode, StopFlag, stop_on_signals
-    from hil.protocol import Fault
+    from hil.drives.bench import PLANT_STATUS_PERIOD_NS
+    from hil.nodes.common import RunMode
+    from hil.signals import StopFlag, stop_on_signals
 
     # ---- validate everything (and build the controller: Riccati etc.)
     scenario = load_scenario(args.scenario, scenario_overrides(args))
@@ -103,7 +135,11 @@ def run(args: argparse.Namespace) -> int:
         mode, scenario.period_s, scenario.steps if args.steps is None else args.steps,
         timeout_ns(args.sensor_timeout_ms, period_ns, mode, "--sensor-timeout-ms"),
         start_timeout_ns=positive_ms(args.start_timeout_s * 1e3, "--start-timeout-s"),
-        phase=args.phase)
+        phase=args.phase, supervision=supervision(args, mode, PLANT_STATUS_PERIOD_NS),
+        on_actuator_fault=cn.OnActuatorFault(args.on_actuator_fault))
+    drive = controller_drive(scenario.actuator, scenario.period_s, params.max_gap_samples,
+                             sensor=scenario.sensor, lockstep=mode is RunMode.LOCKSTEP,
+                             heartbeat_timeout_ms=args.heartbeat_consumer_ms, rearm=args.rearm)
     rt_options(args)
     check_output_paths(args)
 
@@ -119,36 +155,63 @@ def run(args: argparse.Namespace) -> int:
         from logs.recorder import default_log_path
         log_path = Path(args.log) if args.log else default_log_path(scenario.name, args.case)
 
-    # ---- open the bus, then start
-    _, transport, _ = open_transport(args, "hil control")
-    stop = StopFlag()
-    restore = stop_on_signals(stop)
+    # ---- set up the log and progress, open the bus, then start (the bus last: a socket opened
+    # before a slow set-up fills with a running stream's frames that the loop must then drain)
+    from hil.drives import ActuatorKind
+    transport = None
+    stop, rearm = StopFlag(), StopFlag()
+    result = None
+    log_error = None          # the recorder failed (disk full ...): the run went on, the summary says so
     try:
-        with contextlib.ExitStack() as stack:
-            say(f"hil control: {scenario.name}, {scenario.controller.kind}, {mode.value}, period "
-                f"{scenario.period_s * 1e3:g} ms, {params.steps} "
-                f"{'cycles' if mode is RunMode.LOCKSTEP else 'slots'}, sensor timeout "
-                f"{params.sensor_timeout_ns / 1e6:g} ms")
-            sink, frames, rec = _sinks(args, stack, scenario, model, controller, case, mode, log_path)
-            runner = cn.run_lockstep if mode is RunMode.LOCKSTEP else cn.run_realtime
-            result = runner(transport, controller, params, stop=stop, sink=sink, frames=frames)
-            node = result.node
-            if rec is not None and node is not None and node.fault is not Fault.NONE:
-                rec.event(node.fault.name, result.reason, code=int(node.fault),
-                          cycle=len(result.cycle))
+        stack = contextlib.ExitStack()
+        try:
+            with stack:
+                say(f"hil control: {scenario.name}, {scenario.controller.kind}, {mode.value}, period "
+                    f"{scenario.period_s * 1e3:g} ms, {params.steps} "
+                    f"{'cycles' if mode is RunMode.LOCKSTEP else 'slots'}, sensor timeout "
+                    f"{params.sensor_timeout_ns / 1e6:g} ms, actuator {scenario.actuator.kind.value}")
+                sink, frames, rec = _sinks(args, stack, scenario, model, controller, case, mode, log_path)
+                if not args.quiet:        # cycles done and lateness so far, one line on stderr
+                    from hil.progress import CycleProgress
+                    from logs.recorder import fanout
+                    progress = CycleProgress(params.steps, f"hil control {mode.value}")
+                    stack.callback(progress.close)
+                    sink = fanout(sink, progress)
+                _, transport, _ = open_transport(args, "hil control", realtime_now=False,
+                                                 fd=scenario.actuator.kind is ActuatorKind.MOTEUS)
+
+                def event(kind: str, message: str, code: int, cycle: int) -> None:
+                    """A node event (fault, hold, re-arm): said at once and recorded in the log."""
+                    say(f"hil control: cycle {cycle}: {kind}: {message}"
+                        + (f"; re-arm with: kill -USR1 {os.getpid()}" if kind == "HOLD" else ""))
+                    if rec is not None:
+                        rec.event(kind, message, code=code, cycle=cycle)
+
+                runner = cn.run_lockstep if mode is RunMode.LOCKSTEP else cn.run_realtime
+                enter_realtime(args, "hil control")
+                with stop_on_signals(stop, rearm):
+                    result = runner(transport, controller, params, stop=stop, sink=sink, frames=frames,
+                                    drive=drive, events=event, rearm=rearm)
+        except LogError as e:
+            if result is None:            # the log could not even start: nothing was sent
+                raise
+            log_error = str(e)
         if rec is not None:
             st = rec.stats()
             say(f"hil control: log {log_path} ({st.cycles_written} cycles, {st.frames_written} frames"
                 + (f"; dropped {st.dropped_cycles} cycles, {st.dropped_frames} frames"
                    if st.dropped_cycles or st.dropped_frames else "") + ")")
+            if log_error:
+                say(f"hil control: LOGGING STOPPED: {log_error}")
     finally:
-        restore()
-        transport.close()
+        if transport is not None:
+            transport.close()
+    assert result is not None
     summary = result.summary()
     summary.update({"scenario": scenario.name, "controller": scenario.controller.kind,
                     "period_s": scenario.period_s,
                     "sensor_timeout_ms": params.sensor_timeout_ns / 1e6,
-                    "log": None if log_path is None else str(log_path)})
+                    "log": None if log_path is None else str(log_path), "log_error": log_error})
     for line in result.summary_lines():
         say(line)
     write_outputs(args, summary, result)
@@ -177,12 +240,14 @@ def _sinks(args: argparse.Namespace, stack: contextlib.ExitStack, scenario, mode
     rec = None
     if log_path is not None:
         from controller.model_file import model_to_dict
+        from controller.observer import design_doc_of
         from logs.recorder import Recorder
         if model is None:
             from controller.model_file import load_model
             model = load_model(scenario.controller.model)
         rec = stack.enter_context(Recorder(
             log_path, config_doc=scenario.raw, model_doc=model_to_dict(model),
+            design_doc=design_doc_of(controller),
             controller_kind=scenario.controller.kind, n_theta_f=n_f, n_theta_g=n_g,
             source="control", case_index=args.case, case_name=case.name, x0=case.x0,
             period_s=scenario.period_s, on_full="block" if mode.value == "lockstep" else "drop",

@@ -3,7 +3,7 @@
 For every case of SCENARIO (default part-a) it starts 'hil emulate' and 'hil control' as
 separate OS processes that talk only over the bus, first in lockstep and then in real time
 (--mode), and prints ISE/IAE of y - y_d over 10 s and 20 s beside the paper's Table 3
-(proposed 0.0084/0.0340, HAFC 0.0149/0.0497, AFNC 0.0198/0.0587; x0 = [pi/6, 0]) and beside
+(proposed 0.0084/0.0340, HAFC 0.0149/0.0497, AFNC 0.0198/0.0587; x0 = [pi/6, 0]; hil/paper.py) and beside
 the in-process lockstep simulation (hil.lockstep.run_case), says whether the lockstep run's
 commands are bit-identical to the simulation's, and prints the controller's timing summary.
 The real-time runs use SCHED_FIFO when permitted (--rt-priority) and 100 ms watchdog and
@@ -18,6 +18,8 @@ Bus (--bus auto, the default):
      224.0.0.0/4 route on lo) over python-can's udp_multicast — multicast never touches the
      machine's own namespace; 'auto' tries the guest, then the namespace.
 The output says which one ran. --bus INTERFACE:CHANNEL uses that bus as it is.
+While a run goes over the bus, the controller's progress line (cycles done, lateness so far)
+is shown (not with --json or --quiet).
 
 Recording: the controller process of every run records it to MCAP (hil control's log: cycles,
 frames, events), runs/YYYYmmdd-HHMMSS-demo-{mode}-{case:02d}.mcap, unless --no-log; the
@@ -26,7 +28,8 @@ output lists the files (`hil log info`, `hil review`, `hil replay` read them).  
 becomes FILE-{mode}-{case:02d}.rrd).
 
 Exit status: 0 when every run completed (and lockstep matched the simulation bit for bit),
-1 otherwise, 2 on a configuration error.
+1 otherwise (a run that diverged, i.e. whose pendulum fell or whose state went non-finite,
+is a failure), 2 on a configuration error.
 """
 
 from __future__ import annotations
@@ -43,6 +46,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from hil.commands import add_actuator_argument
 from hil.commands._log_options import add_log_arguments, add_rerun_arguments, live_viewer
 
 HELP = "emulator and controller as two processes over CAN: Part A vs Table 3 and the simulation"
@@ -64,6 +68,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", metavar="KIND",
                    help="controller kind (afwnc, hafc, afnc, ...); the same as "
                         "--set controller.kind=KIND")
+    add_actuator_argument(p)
     p.add_argument("--model", metavar="FILE", help="model file (JSON) for the controller")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set duration_s=5 (repeatable)")
@@ -76,11 +81,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rt-priority", default="auto", metavar="N|auto|off",
                    help="SCHED_FIFO priority of the controller process (the emulator gets N+10); "
                         "auto (default): 50 when the OS allows SCHED_FIFO (root, or "
-                        "RLIMIT_RTPRIO), else off. When the demo re-runs itself in the UML guest "
-                        "as root, the guest process also gets nice -10 on the host")
+                        "RLIMIT_RTPRIO), else off. When the demo re-runs itself in the UML guest, "
+                        "the guest is pinned to one host CPU and, as root, runs at nice -20 there")
     p.add_argument("--keep", metavar="DIR",
                    help="keep the processes' logs, JSON reports and traces in DIR")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of tables "
+                   "(and no progress line)")
+    p.add_argument("--quiet", action="store_true", help="no progress line (cycles done, lateness so far) "
+                   "while a run goes over the bus")
     add_log_arguments(p)
     add_rerun_arguments(p)
 
@@ -110,6 +118,8 @@ def _scenario_argv(args: argparse.Namespace) -> list[str]:
     argv = [args.scenario]
     if args.controller:
         argv += ["--controller", args.controller]
+    if args.actuator:
+        argv += ["--actuator", args.actuator]
     if args.model:
         argv += ["--model", str(Path(args.model).resolve())]
     for item in args.overrides:
@@ -125,6 +135,8 @@ def _rerun_argv(args: argparse.Namespace) -> list[str]:
         argv += ["--keep", str(Path(args.keep).resolve())]
     if args.json:
         argv.append("--json")
+    if args.quiet:
+        argv.append("--quiet")
     if args.no_log:
         argv.append("--no-log")
     if args.rerun:
@@ -157,6 +169,25 @@ def _controller_log_args(args: argparse.Namespace, scenario: Any, mode: str, ind
     return argv, path
 
 
+class _Status:
+    """The controller process's progress line (hil.progress), shown while a run goes over the bus:
+    rewritten in place on a terminal, else printed as it comes."""
+
+    def __init__(self) -> None:
+        self.tty = sys.stdout.isatty()
+        self.shown = False
+
+    def __call__(self, line: str) -> None:
+        from hil.progress import PREFIX
+        text = "    " + line[len(PREFIX):].strip()
+        print(("\r\033[K" + text) if self.tty else text, end="" if self.tty else "\n", flush=True)
+        self.shown = True
+
+    def done(self) -> None:
+        if self.tty and self.shown:
+            print(flush=True)
+
+
 def _info(args: argparse.Namespace, line: str) -> None:
     print(line, file=sys.stderr if args.json else sys.stdout, flush=True)
 
@@ -170,11 +201,6 @@ def _in_guest(args: argparse.Namespace) -> int | None:
     _info(args, "hil demo: this kernel has no SocketCAN vcan0: re-running the demo inside the "
                 "project's User-Mode-Linux guest (hil/guest/vcan-guest), which has one")
     env = dict(os.environ, HIL_DEMO_VIA="guest")
-    if _rt_priority(args.rt_priority) is not None and os.geteuid() == 0:
-        try:
-            os.nice(-10)   # the guest is a host process: let the host serve it first
-        except OSError:
-            pass
     if args.keep:
         keep = Path(args.keep).resolve()
         keep.mkdir(parents=True, exist_ok=True)
@@ -246,17 +272,33 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _metrics_of(scenario: Any, trace: dict[str, Any]) -> Any:
+    """ISE/IAE etc. of the emulator's first scenario.steps samples (a real-time emulator runs
+    on in its safe state until it is stopped after the controller)."""
     import numpy as np
 
     from hil.metrics import case_metrics
 
-    t = np.asarray(trace["t_s"])
+    n = scenario.steps
+    t = np.asarray(trace["t_s"])[:n]
     yd = np.array([scenario.reference.derivatives(float(ti), 0)[0] for ti in t])
-    u = np.asarray(trace["u"])
+    u = np.asarray(trace["u"])[:n]
     lim = scenario.plant.force_limit_n
     if lim is not None:
         u = np.clip(u, -lim, lim)
-    return case_metrics(t, np.asarray(trace["x1"]) - yd, u, scenario.period_s)
+    return case_metrics(t, np.asarray(trace["x1"])[:n] - yd, u, scenario.period_s)
+
+
+def _fell(scenario: Any, trace: dict[str, Any]) -> str | None:
+    """Why the run diverged (non-finite state, or the pendulum fell past pi/2), or None."""
+    import numpy as np
+
+    x1 = np.asarray(trace["x1"])[:scenario.steps]
+    if not np.all(np.isfinite(x1)):
+        return "the plant state went non-finite"
+    worst = float(np.max(np.abs(x1))) if x1.size else 0.0
+    if worst >= math.pi / 2:
+        return f"the pendulum fell (max |x1| {worst:.2f} rad)"
+    return None
 
 
 def _row(label: str, m: Any, note: str = "") -> str:
@@ -269,7 +311,8 @@ def _row(label: str, m: Any, note: str = "") -> str:
 def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_text: str) -> int:
     import numpy as np
 
-    from hil.bench import PAPER_TABLE_3, bit_identical, run_pair
+    from hil.bench import bit_identical, run_pair
+    from hil.paper import LABELS, PAPER_TABLE_3
     from hil.config import make_controller
     from hil.lockstep import run_case
 
@@ -286,6 +329,15 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
                                             f"{min(prio + 10, 99)})" if prio is not None
                                             else "without SCHED_FIFO (not permitted or off)")
              + "; watchdog and sensor timeout 100 ms")
+    # In the one-vCPU UML guest the PLANT_TRUTH frame (logging only, it changes no command)
+    # is the pair's dearest per-cycle cost: measured there at 1 kHz, case 1 overran 4352 and
+    # 6516 of about 20000 slots with it (the second run diverged) and 856 and 1768 without.
+    rt_emulator = REALTIME_EMULATOR
+    if "realtime" in modes and os.environ.get("HIL_GUEST") == "uml":
+        rt_emulator = (*REALTIME_EMULATOR, "--no-truth")
+        info("hil demo: in the User-Mode-Linux guest the real-time runs send no PLANT_TRUTH "
+             "frames (one vCPU: at 1 kHz they cost the loop its rate); their logs hold no "
+             "plant truth, the lockstep runs' logs do")
 
     sims = []
     for case in scenario.cases:
@@ -307,10 +359,14 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
                 info(f"  over CAN, {mode}, {case.name}: emulator + controller processes ...")
                 rt = mode == "realtime"
                 log_args, log = _controller_log_args(args, scenario, mode, i, stamp, target)
+                status = None if args.json or args.quiet else _Status()
                 pair = run_pair(_scenario_argv(args), i, mode, bus, tmp,
                                 rt_priority=prio if rt else None,
-                                emulator_args=REALTIME_EMULATOR if rt else (),
-                                controller_args=(*(REALTIME_CONTROLLER if rt else ()), *log_args))
+                                emulator_args=rt_emulator if rt else (),
+                                controller_args=(*(REALTIME_CONTROLLER if rt else ()), *log_args),
+                                on_progress=status)
+                if status is not None:
+                    status.done()
                 if log is not None and log.exists():
                     logs.append(log)
                     info(f"    log {log}")
@@ -333,6 +389,11 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
                     continue
                 m = _metrics_of(scenario, pair.emulator_trace)
                 entry["metrics"] = m
+                fell = _fell(scenario, pair.emulator_trace)
+                if fell is not None:        # a diverged run is a failure, not a footnote
+                    entry["ok"] = False
+                    entry["diverged"] = fell
+                    ok = False
                 if mode == "lockstep":
                     same, n_equal, first = bit_identical(pair.emulator_trace["u"], sims[i].u)
                     x_same = np.array_equal(np.c_[pair.emulator_trace["x1"],
@@ -353,7 +414,8 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
         def plain(m: Any) -> Any:
             return {k: getattr(m, k) for k in m.__dataclass_fields__}
         doc = {"scenario": scenario.name, "controller": scenario.controller.kind, "bus": bus_text,
-               "paper_table_3": [{"label": lab, "ise": a, "iae": b} for lab, a, b in PAPER_TABLE_3],
+               "paper_table_3": [{"label": f"paper: {LABELS[k]}", "ise": a, "iae": b}
+                                 for k, (a, b) in PAPER_TABLE_3.items()],
                "simulation": [{"case": c.name, "metrics": plain(s.metrics)}
                               for c, s in zip(scenario.cases, sims)],
                "runs": [{**{k: v for k, v in r.items() if k != "metrics"},
@@ -371,8 +433,8 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
         print(f"\n{case.name}", file=out)
         print(head, file=out)
         if math.isclose(case.x0[0], math.pi / 6, rel_tol=1e-9) and case.x0[1] == 0:
-            for label, ise, iae in PAPER_TABLE_3:
-                print(f"  {label:<34} {ise:>8.4f} {iae:>8.4f} {'':>8} {'':>8} {'':>9}  "
+            for kind, (ise, iae) in PAPER_TABLE_3.items():
+                print(f"  {'paper: ' + LABELS[kind]:<34} {ise:>8.4f} {iae:>8.4f} {'':>8} {'':>8} {'':>9}  "
                       "(Table 3)", file=out)
         print(_row("in-process lockstep (run_case)", sims[i].metrics), file=out)
         for r in results:
@@ -389,6 +451,8 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
                 n = len(sims[i].u)
                 note = (f"commands bit-identical to the simulation: {n}/{n}" if r["bit_identical"]
                         else f"DIFFERENT from the simulation at sample {r['first_difference']}")
+            if r.get("diverged"):
+                note = (note + "; " if note else "") + f"FAILED, DIVERGED: {r['diverged']}"
             trips = (r.get("emulator") or {}).get("watchdog_trips") or 0
             if trips:  # the plant went to its safe state (force ramped to zero): say so beside the numbers
                 note = (note + "; " if note else "") + \

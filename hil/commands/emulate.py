@@ -20,6 +20,11 @@ so, until a REARM command. A SAFE_STOP command latches the same state with fault
 Invalid frames (bad CRC, stale or skipped counter, wrong length, unknown id or mode, and
 frames with the plant's own ids sent by someone else) are rejected and counted.
 
+Faults: the scenario's [[fault]] entries act here (README, "Fault injection"): plant faults
+through the emulation, bus faults on this node's traffic in both directions (lockstep: by
+sample; realtime: by time since the first COMMAND, start_s / duration_s). Process faults
+(bus_down, node_stop, node_kill) are the campaign runner's and are refused here.
+
 At the end (steps done, or SIGINT/SIGTERM) it sends a last PLANT_STATUS and prints a summary.
 Exit status: 0 = completed or stopped cleanly, 1 = ended without a controller (start timeout)
 or with the plant diverged, 2 = configuration or bus error (nothing was sent).
@@ -36,16 +41,19 @@ from hil.commands._bench import (
     add_output_arguments,
     add_rt_arguments,
     add_steps_argument,
+    add_supervision_arguments,
     check_output_paths,
     open_transport,
     period_ns_of,
     positive_ms,
     rt_options,
     say,
+    supervision,
     timeout_ns,
     write_outputs,
 )
 
+MOTEUS_DEFAULT_TIMEOUT_NS = 100_000_000   # moteus' servo.default_timeout_s (0.1 s)
 HELP = "run the plant emulator as a CAN node (lockstep or real time, with a watchdog)"
 
 
@@ -71,6 +79,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default: wait until stopped)")
     p.add_argument("--no-truth", action="store_true",
                    help="do not send PLANT_TRUTH frames (the true state, for logging only)")
+    p.add_argument("--fault-at-sample", type=int, metavar="N",
+                   help="cia402 and moteus only: the emulated drive faults at plant sample N "
+                        "(cia402: EMCY 0x2310, over-current; moteus: mode 1, fault 33, motor "
+                        "driver) - a test of the controller's fault handling")
+    add_supervision_arguments(p, "controller")
     add_output_arguments(p)
     add_rt_arguments(p)
 
@@ -78,8 +91,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from hil.config import load_scenario
     from hil.errors import ConfigError
-    from hil.nodes.common import RunMode, StopFlag, stop_on_signals
-    from plant_emulator import node as pn
+    from hil.drives import SafetyParams
+    from hil.drives.bench import CONTROLLER_STATUS_PERIOD_NS
+    from hil.nodes import plant as pn
+    from hil.nodes.common import RunMode
+    from hil.signals import StopFlag, stop_on_signals
     from plant_emulator.emulation import Emulation
 
     # ---- validate everything
@@ -96,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     steps = scenario.steps if args.steps is None else args.steps
     if steps < 0:
         raise ConfigError(f"--steps must be >= 0, got {steps}")
-    node_params = pn.PlantNodeParams(
+    node_params = SafetyParams(
         timeout_ns(args.watchdog_ms, period_ns, mode, "--watchdog-ms"),
         positive_ms(args.ramp_ms, "--ramp-ms", allow_zero=True))
     start_timeout = None
@@ -104,30 +120,124 @@ def run(args: argparse.Namespace) -> int:
         start_timeout = positive_ms(args.start_timeout_s * 1e3, "--start-timeout-s")
     params = pn.EmulatorParams(mode, period_ns, steps or None, node_params,
                                resend_ns=positive_ms(args.resend_ms, "--resend-ms"),
-                               start_timeout_ns=start_timeout, send_truth=not args.no_truth)
+                               start_timeout_ns=start_timeout, send_truth=not args.no_truth,
+                               actuator=scenario.actuator,
+                               supervision=supervision(args, mode, CONTROLLER_STATUS_PERIOD_NS))
+    from hil.faults.spec import BUS_KINDS, PROCESS_KINDS, plant_faults
+    bus_faults = [f for f in scenario.faults if f.kind in BUS_KINDS]
+    for i, f in enumerate(scenario.faults):
+        if f.kind in PROCESS_KINDS:
+            raise ConfigError(f"fault[{i}].kind {f.kind.value} acts on a process or the interface; "
+                              "hil campaign applies it, hil emulate cannot")
+        if f.kind in BUS_KINDS:
+            f.window(period_ns, mode is RunMode.LOCKSTEP)   # lockstep refuses time positions
     rt_options(args)
     check_output_paths(args)
-    emulation = Emulation(scenario.plant, scenario.sensor, scenario.period_s)
+    emulation = Emulation(scenario.plant, scenario.sensor, scenario.period_s,
+                          plant_faults(scenario.faults, scenario.period_s))
+    from hil.drives import ActuatorKind
+    if scenario.actuator.kind is ActuatorKind.CIA402:
+        return _run_cia402(args, scenario, case, emulation, period_ns, start_timeout)
+    if scenario.actuator.kind is ActuatorKind.MOTEUS:
+        return _run_moteus(args, scenario, case, emulation, period_ns, start_timeout, node_params,
+                           steps)
+    if args.fault_at_sample is not None:
+        raise ConfigError("--fault-at-sample needs --actuator cia402 or moteus")
 
     # ---- open the bus, then start
     _, transport, _ = open_transport(args, "hil emulate")
+    if bus_faults:
+        from hil.faults.bus import FaultyTransport
+        transport = FaultyTransport(transport, bus_faults, lockstep=mode is RunMode.LOCKSTEP,
+                                    period_ns=period_ns, node="plant")
     stop = StopFlag()
-    restore = stop_on_signals(stop)
     try:
         say(f"hil emulate: {scenario.name} case {args.case} ({case.name}), {mode.value}, period "
             f"{scenario.period_s * 1e3:g} ms, {'until stopped' if not steps else f'{steps} samples'}, "
-            f"watchdog {node_params.watchdog_ns / 1e6:g} ms")
+            f"watchdog {node_params.watchdog_ns / 1e6:g} ms, actuator {scenario.actuator.kind.value}")
         runner = pn.run_lockstep if mode is RunMode.LOCKSTEP else pn.run_realtime
-        result = runner(transport, emulation, (case.x0[0], case.x0[1]), params, stop=stop)
+        with stop_on_signals(stop):
+            result = runner(transport, emulation, (case.x0[0], case.x0[1]), params, stop=stop)
     finally:
-        restore()
         transport.close()
     summary = result.summary()
     summary.update({"scenario": scenario.name, "case": args.case, "x0": list(case.x0),
-                    "watchdog_ms": node_params.watchdog_ns / 1e6, "period_s": scenario.period_s})
+                    "watchdog_ms": node_params.watchdog_ns / 1e6, "period_s": scenario.period_s,
+                    "faults": [{"fault": i, "kind": f.kind.value, "samples_affected": n}
+                               for i, (f, n) in enumerate(zip(emulation.faults, emulation.affected))]
+                              + (transport.summary() if bus_faults else [])})
     for line in result.summary_lines():
         say(line)
     write_outputs(args, summary, result)
     if result.reason.startswith(("no command", "plant state")):
         return 1
     return 0
+
+
+def _run_cia402(args: argparse.Namespace, scenario, case, emulation, period_ns: int,
+                start_timeout: int | None) -> int:
+    """The SYNC-paced CiA 402 drive + CiA 406 encoder (hil.drives.cia402.runners.run_axis):
+    the same loop in both modes; the manager configures the heartbeat consumer (0x1016), so
+    --watchdog-ms, --ramp-ms (0x6087 is the ramp) and --resend-ms do not apply."""
+    from hil.drives import cia402_params
+    from hil.drives.cia402.runners import AxisParams, run_axis
+    from hil.signals import StopFlag, stop_on_signals
+
+    params = AxisParams(period_ns, start_timeout_ns=start_timeout,
+                        fault_at_sample=args.fault_at_sample, steps=args.steps or None,
+                        lockstep=args.mode == "lockstep")
+    cia = cia402_params(scenario.actuator)
+    _, transport, _ = open_transport(args, "hil emulate")
+    stop = StopFlag()
+    try:
+        say(f"hil emulate: {scenario.name} case {args.case} ({case.name}), cia402 drive node "
+            f"{cia.drive_node_id} + encoder node {cia.encoder_node_id}, SYNC-paced "
+            f"({args.mode}), period {scenario.period_s * 1e3:g} ms")
+        with stop_on_signals(stop):
+            result = run_axis(transport, emulation, (case.x0[0], case.x0[1]), cia, params,
+                              stop=stop)
+    finally:
+        transport.close()
+    summary = result.summary()
+    summary.update({"scenario": scenario.name, "case": args.case, "x0": list(case.x0),
+                    "period_s": scenario.period_s})
+    for line in result.summary_lines():
+        say(line)
+    write_outputs(args, summary, result)
+    return result.exit_code
+
+
+def _run_moteus(args: argparse.Namespace, scenario, case, emulation, period_ns: int,
+                start_timeout: int | None, safety, steps: int) -> int:
+    """The emulated moteus servo (hil.drives.moteus.runners.run_servo) on a CAN FD bus:
+    --watchdog-ms is its servo.default_timeout_s (default in real time: moteus' 100 ms),
+    --ramp-ms the torque ramp of its position timeout; --resend-ms and --no-truth do not apply
+    (it only answers queries)."""
+    from hil.drives.moteus.runners import ServoRunParams, run_servo
+    from hil.drives.moteus.servo import ServoParams
+    from hil.signals import StopFlag, stop_on_signals
+
+    watchdog_ns = safety.watchdog_ns
+    if args.watchdog_ms is None and args.mode == "realtime":
+        watchdog_ns = MOTEUS_DEFAULT_TIMEOUT_NS    # moteus' own servo.default_timeout_s
+    servo = ServoParams.of(scenario.actuator, watchdog_ns, safety.ramp_ns)
+    params = ServoRunParams(period_ns, args.mode == "lockstep", steps=steps or None,
+                            start_timeout_ns=start_timeout, fault_at_sample=args.fault_at_sample)
+    _, transport, _ = open_transport(args, "hil emulate", fd=True)
+    stop = StopFlag()
+    try:
+        say(f"hil emulate: {scenario.name} case {args.case} ({case.name}), moteus servo id "
+            f"{servo.servo_id} on CAN FD, {args.mode}, period {scenario.period_s * 1e3:g} ms, "
+            f"watchdog {servo.watchdog_ns / 1e6:g} ms")
+        with stop_on_signals(stop):
+            result = run_servo(transport, emulation, (case.x0[0], case.x0[1]), scenario.actuator,
+                               servo, params, stop=stop)
+    finally:
+        transport.close()
+    summary = result.summary()
+    summary.update({"scenario": scenario.name, "case": args.case, "x0": list(case.x0),
+                    "period_s": scenario.period_s})
+    for line in result.summary_lines():
+        say(line)
+    write_outputs(args, summary, result)
+    return result.exit_code

@@ -81,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"plant.force_limit_n={plant_lim:g} would clip the command, so the log would not hold "
                           f"the applied force; set controller.force_limit_n <= {plant_lim:g}")
     from hil.config import make_controller
+    from hil.lockstep import check_memory
+    check_memory(scenario, scenario.steps * len(scenario.cases))   # excite keeps every case's run
     controller = make_controller(scenario)
     n = len(scenario.cases)
     runs = []

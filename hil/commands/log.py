@@ -48,9 +48,11 @@ def run(args: argparse.Namespace) -> int:
         d = summarize(args.log, recover=args.recover)
         print(json.dumps(d) if args.json else format_info(d))
         return 0
+    from hil.commands._paths import output_file
     from logs.info import export_frames
 
     out = args.output or str(Path(args.log).with_suffix(f".{args.format}"))
+    output_file(out, "-o")
     n = export_frames(args.log, out, args.format, recover=args.recover, clock=args.clock)
     print(f"wrote {n} frames to {out}")
     return 0

@@ -43,7 +43,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({
             "log": res.path, "identical": res.identical, "controller": res.controller_kind,
             "cycles_logged": res.cycles_logged, "cycles_compared": res.cycles_compared,
+            "slots_skipped": res.slots_skipped,
             "finalised": info.finalised, "recorded_git_revision": info.git_revision,
+            "design_from_log": res.design_from_log, "fresh_design_differs": res.fresh_design_differs,
             "first_difference": None if d is None else {
                 "cycle": d.cycle, "t_s": d.t_s, "field": d.field, "logged": d.logged, "replayed": d.replayed,
                 "also": d.also}}))
@@ -56,11 +58,24 @@ def run(args: argparse.Namespace) -> int:
     if args.overrides or args.model:
         changes = [f"--set {o}" for o in args.overrides] + ([f"--model {args.model}"] if args.model else [])
         print(f"  rebuilt with {' '.join(changes)}")
+    if res.fresh_design_differs is None:
+        print("  observer design: solved on this machine (the log holds none)")
+    else:
+        src = "the log's" if res.design_from_log else "solved here (the log's was made for other settings)"
+        agree = ("a fresh design on this machine agrees bit for bit" if not res.fresh_design_differs else
+                 f"a fresh design on this machine differs in {', '.join(res.fresh_design_differs)} "
+                 "(LAPACK/BLAS rounding differs between CPUs)")
+        print(f"  observer design: {src}; {agree}")
     if d is None:
-        print(f"bit-identical: {res.cycles_compared} of {res.cycles_logged} cycles ({wall:.2f} s)")
+        skipped = (f"; {res.slots_skipped} real-time slots skipped by overruns were not stepped, in the run "
+                   "either" if res.slots_skipped else "")
+        print(f"bit-identical: {res.cycles_compared} of {res.cycles_logged} cycles{skipped} ({wall:.2f} s)")
         return 0
     also = f"; also differing in that cycle: {', '.join(d.also[:8])}{' ...' if len(d.also) > 8 else ''}" if d.also else ""
     print(f"DIFFERENT at cycle {d.cycle} (t = {d.t_s:.6f} s), field {d.field}: "
           f"logged {d.logged!r}, replayed {d.replayed!r}{also}")
+    if res.fresh_design_differs is None and info.controller_kind != "excite":
+        print("  (the log holds no observer design: one solved on another CPU can differ in its last "
+              "bits; re-record the log with this version of hil)")
     print(f"  cycles 0..{d.cycle - 1} identical ({wall:.2f} s)", file=sys.stderr)
     return 1

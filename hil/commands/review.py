@@ -44,12 +44,12 @@ def run(args: argparse.Namespace) -> int:
     if args.connect:
         import rerun as rr
 
-        from logs.reader import iter_cycle_batches
-        from logs.rerun_view import blueprint
+        from logs.reader import open_log
+        from logs.review import default_blueprint
         rec = rr.RecordingStream("hil")
-        first = next(iter_cycle_batches(args.log, batch=1, recover=args.recover), None)
-        has_timing = first is not None and bool((first["scheduled_ns"] != 0).any())
-        rec.connect_grpc(args.connect, default_blueprint=blueprint(has_timing=has_timing))
+        with open_log(args.log, recover=args.recover) as lf:
+            bp = default_blueprint(lf)
+        rec.connect_grpc(args.connect, default_blueprint=bp)
         st = convert(args.log, None, recover=args.recover, every=args.every, recording=rec)
         rec.flush()
         print(f"sent {st.sent} of {st.cycles} cycles to {args.connect} in {st.seconds:.2f} s")
@@ -57,6 +57,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.save and not args.web and not have_display():
         raise HilError("no display for the native viewer: use --save OUT.rrd, or --web (served on 127.0.0.1)")
     out = args.save or str(Path(args.log).with_suffix(".rrd"))
+    from hil.commands._paths import output_file
+    output_file(out, "--save")
+    if args.screenshot:
+        output_file(args.screenshot, "--screenshot")
     st = convert(args.log, out, recover=args.recover, every=args.every)
     print(f"converted {st.cycles} cycles ({st.sent} plotted, {st.events} events) in {st.seconds:.2f} s "
           f"-> {out} ({st.rrd_bytes / 1e6:.1f} MB)", flush=True)
@@ -64,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         screenshot(out, args.screenshot)
         print(f"screenshot {args.screenshot}")
     if args.web:
-        from logs.recorder import stop_on_signals
+        from hil.signals import stop_on_signals
         with stop_on_signals():                  # SIGTERM too ends the viewer we started
             v, url = serve_web(out, web_port=args.web_port, grpc_port=args.grpc_port)
             print(f"web viewer at {url}  (Ctrl-C to stop)", flush=True)

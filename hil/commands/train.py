@@ -45,6 +45,14 @@ def _dilations(text: str) -> tuple[int, ...]:
         raise ConfigError(f"--dilations must be LO..HI or a comma list of integers, got {text!r}") from None
 
 
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Refuse, before the training, a model or plot path that cannot be written."""
+    from hil.commands._paths import output_file
+    output_file(args.output, "-o")
+    if not args.no_plot:
+        output_file(args.plot or args.output.with_suffix(".png"), "--plot")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("logs", metavar="LOG", nargs="+", help="MCAP logs of `hil excite` (or .npz datasets)")
     p.add_argument("-o", "--output", metavar="MODEL.json", type=Path, required=True, help="model file to write")
@@ -52,6 +60,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="f_hat vs f, g_hat vs g over the region (default: MODEL.png; needs the true plant)")
     p.add_argument("--no-plot", action="store_true", help="do not write the plot")
     d = p.add_argument_group("dataset")
+    d.add_argument("--recover", action="store_true",
+                   help="read logs that were not finalised (killed run) or are damaged, up to what is intact")
     d.add_argument("--method", choices=("auto", "truth", "savgol"), default="auto",
                    help="state and x2' from the emulator's truth, or Savitzky-Golay from y (default auto: "
                         "truth where the log has it)")
@@ -79,6 +89,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     r = p.add_argument_group("refinement")
     r.add_argument("--epochs", type=int, default=30, help="EKF/RLS epochs at most (default 30; 0 = OLS only)")
     r.add_argument("--seed", type=int, default=0, help="seed of the EKF's sample order")
+    from hil.commands import add_executor_arguments
+    add_executor_arguments(p.add_argument_group("reading the logs"), "the logs are read (one task per log)")
     o = p.add_argument_group("report")
     o.add_argument("--region", metavar="X1LO,X1HI,X2LO,X2HI", default="-1,1,-10,10",
                    help="operating region for the report and the g_hat > 0 check (default -1,1,-10,10)")
@@ -108,9 +120,18 @@ def run(args: argparse.Namespace) -> int:
                               block_s=args.block_s, validation_every=args.validation_every)
     except (ValueError, TypeError) as e:
         raise ConfigError(str(e)) from None
-    data = dataset_from_logs(args.logs, opts)
+    _check_outputs(args)
+    from hil.commands import executor_from_args
+    from hil.studies.executors import map_ordered
+    executor = executor_from_args(args, len(args.logs))
+    try:
+        data = dataset_from_logs(args.logs, opts, recover=args.recover,
+                                 map_fn=lambda fn, items: map_ordered(executor, fn, items))
+    finally:
+        executor.close()
     if not args.json:
-        print(f"read {len(args.logs)} log(s): {len(data)} samples", flush=True)
+        print(f"read {len(args.logs)} log(s) ({executor.name}, {executor.workers} worker(s)): "
+              f"{len(data)} samples", flush=True)
     progress = False if args.no_progress else None
     result = train(data, cfg, progress=progress,
                    provenance={"made_by": "hil train", "logs": [str(p) for p in args.logs],

@@ -1,2 +1,3 @@
-"""The two bench nodes over CAN: the controller process (controller.py) and what both share;
-the plant emulator node lives in plant_emulator/node.py."""
+"""The two CAN nodes on one skeleton (common.py: heartbeat, send budget, frame tap, stop
+flag, summaries): the controller process (controller.py) and the plant emulator (plant.py).
+Both speak to the actuator through a drive (hil.drives)."""

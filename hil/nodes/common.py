@@ -1,24 +1,33 @@
-"""What both bench nodes share: receive checks (decode + E2E counter), transmit counters,
-the clean-stop flag that SIGINT/SIGTERM set, and small report helpers. No I/O, no clock."""
+"""The node skeleton both nodes share: run modes and timeout defaults, the heartbeat schedule,
+the frame tap (Tapped: every frame to the recorder), the clean-stop flag that SIGINT/SIGTERM set,
+and the summary helpers. The protocol itself is the drive's (hil.drives)."""
 
 from __future__ import annotations
 
-import signal
-from collections import Counter
-from collections.abc import Callable
+import contextlib
+from array import array
+from collections import Counter, deque
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
 from enum import Enum
-from types import FrameType
 from typing import Any
 
-from hil.protocol import (
-    CONTROLLER_STATUS_ID,
-    PLANT_STATUS_ID,
-    CounterCheck,
-    Frame,
-)
-from hil.protocol import decode as _decode
-from hil.errors import ProtocolError
-from hil.protocol.codec import DATABASE
+from hil.drives import FOREIGN_SENDER
+from hil.errors import ConfigError
+from hil.protocol import Fault
+from hil.transport import FrameTransport, RxFrame
+
+
+def int_trace() -> array:
+    """A per-cycle trace of integers: 8 bytes an entry (a list of ints costs about 36)."""
+    return array("q")
+
+
+def float_trace() -> array:
+    """A per-cycle trace of floats: 8 bytes an entry (a list of floats costs 32)."""
+    return array("d")
+
+FrameSink = Callable[[int, int, bytes, str], None]
 
 class RunMode(Enum):
     """lockstep: one period per exchanged frame pair, bit-reproducible; realtime: the clock."""
@@ -27,20 +36,10 @@ class RunMode(Enum):
     REALTIME = "realtime"
 
 
-FOREIGN_SENDER = "FOREIGN_SENDER"   # a frame with an id only this node sends: someone spoofs it
 WATCHDOG_CAP_NS = 100_000_000       # 100 ms: the longest real-time watchdog / sensor timeout
 DEFAULT_TIMEOUT_PERIODS = 5         # default watchdog / sensor timeout, in periods
 LOCKSTEP_TIMEOUT_NS = 1_000_000_000  # default in lockstep (timing must not change the outcome)
-
-
-def nominal_period_ns(arbitration_id: int) -> int:
-    """The DBC's GenMsgCycleTime of a frame, in ns (e.g. 10 ms for the status heartbeats)."""
-    ms = DATABASE.get_message_by_frame_id(arbitration_id).cycle_time or 0
-    return int(ms) * 1_000_000
-
-
-PLANT_STATUS_PERIOD_NS = nominal_period_ns(PLANT_STATUS_ID)
-CONTROLLER_STATUS_PERIOD_NS = nominal_period_ns(CONTROLLER_STATUS_ID)
+SEND_BUDGET_NS = 20_000_000         # lockstep and stop frames: how long a busy bus is retried
 
 
 def default_timeout_ns(period_ns: int, lockstep: bool) -> int:
@@ -50,84 +49,170 @@ def default_timeout_ns(period_ns: int, lockstep: bool) -> int:
     return min(DEFAULT_TIMEOUT_PERIODS * period_ns, WATCHDOG_CAP_NS)
 
 
-class RxCheck:
-    """Decode and counter-check received frames; every refusal is counted by kind.
+DEFAULT_PEER_TIMEOUT_BEATS = 10     # peer heartbeat timeout, in the peer's heartbeat periods
+DEFAULT_BAD_FRAME_LIMIT = 10        # more than this many rejected frames ...
+DEFAULT_BAD_FRAME_WINDOW_NS = 100_000_000   # ... within 100 ms -> BAD_FRAME_LIMIT
 
-    ``own_ids`` are the ids this node transmits: receiving one means another node is sending
-    as us (SocketCAN does not loop a socket's own frames back to it), counted FOREIGN_SENDER.
+
+def default_peer_timeout_ns(heartbeat_period_ns: int, lockstep: bool) -> int:
+    """Default peer heartbeat timeout: 10 heartbeat periods (100 ms for the bench); 1 s in lockstep."""
+    if lockstep:
+        return LOCKSTEP_TIMEOUT_NS
+    return DEFAULT_PEER_TIMEOUT_BEATS * heartbeat_period_ns
+
+
+@dataclass(frozen=True, slots=True)
+class Supervision:
+    """How a node supervises its peer (both nodes, issue 16).
+
+    peer_timeout_ns: no heartbeat from the peer for this long, once the node runs (the
+    controller from its first measurement, the plant from the first valid command) ->
+    fault HEARTBEAT_TIMEOUT; None = the peer's heartbeat is not supervised.
+    bad_frame_limit / bad_frame_window_ns: more than bad_frame_limit rejected frames within
+    the window -> fault BAD_FRAME_LIMIT. Any frame with one of this node's own ids
+    (FOREIGN_SENDER: a second controller, or a second plant, on the bus) is the same fault at
+    once: two senders of one stream make the peer's counter check reject both.
     """
 
-    __slots__ = ("own_ids", "counters", "rejects")
+    peer_timeout_ns: int | None = None
+    bad_frame_limit: int = DEFAULT_BAD_FRAME_LIMIT
+    bad_frame_window_ns: int = DEFAULT_BAD_FRAME_WINDOW_NS
 
-    def __init__(self, own_ids: frozenset[int]) -> None:
-        self.own_ids = own_ids
-        self.counters = CounterCheck()
-        self.rejects: Counter[str] = Counter()
+    def __post_init__(self) -> None:
+        if self.peer_timeout_ns is not None and not (
+                isinstance(self.peer_timeout_ns, int) and self.peer_timeout_ns > 0):
+            raise ConfigError(f"--peer-timeout-ms must be > 0, got {self.peer_timeout_ns!r} ns")
+        if isinstance(self.bad_frame_limit, bool) or not isinstance(self.bad_frame_limit, int) \
+                or self.bad_frame_limit < 0:
+            raise ConfigError(f"--bad-frame-limit must be an integer >= 0, got {self.bad_frame_limit!r}")
+        if not (isinstance(self.bad_frame_window_ns, int) and self.bad_frame_window_ns > 0):
+            raise ConfigError(f"--bad-frame-window-ms must be > 0, got {self.bad_frame_window_ns!r} ns")
 
-    def check(self, arbitration_id: int, data: bytes) -> Frame | None:
-        try:
-            frame = _decode(arbitration_id, data)
-        except ProtocolError as e:
-            self.rejects[str(e.kind)] += 1
+
+class PeerSupervisor:
+    """Supervision of the peer node (see Supervision): ``rejected`` after every frame the
+    drive refused, ``check`` once per cycle; both return (fault, reason) when it trips."""
+
+    __slots__ = ("sup", "armed_ns", "_times", "_foreign")
+
+    def __init__(self, sup: Supervision) -> None:
+        self.sup = sup
+        self.armed_ns: int | None = None
+        self._times: deque[int] = deque(maxlen=sup.bad_frame_limit + 1)
+        self._foreign = 0
+
+    def arm(self, now_ns: int) -> None:
+        if self.armed_ns is None:
+            self.armed_ns = now_ns
+
+    def rejected(self, now_ns: int, rejects: Counter[str]) -> tuple[Fault, str] | None:
+        foreign = rejects.get(FOREIGN_SENDER, 0)
+        if foreign > self._foreign:
+            self._foreign = foreign
+            return Fault.BAD_FRAME_LIMIT, ("a frame with this node's own id arrived from another "
+                                          "sender (a second node of the same kind on the bus?)")
+        t = self._times
+        t.append(now_ns)
+        if len(t) == t.maxlen and now_ns - t[0] <= self.sup.bad_frame_window_ns:
+            return Fault.BAD_FRAME_LIMIT, (
+                f"more than {self.sup.bad_frame_limit} rejected frames within "
+                f"{self.sup.bad_frame_window_ns / 1e6:g} ms ({format_counts(dict(rejects))})")
+        return None
+
+    def deadline_ns(self, peer_heartbeat_ns: int | None) -> int | None:
+        timeout, armed = self.sup.peer_timeout_ns, self.armed_ns
+        if timeout is None or armed is None:
             return None
-        if arbitration_id in self.own_ids:
-            self.rejects[FOREIGN_SENDER] += 1
+        last = armed if peer_heartbeat_ns is None or peer_heartbeat_ns < armed else peer_heartbeat_ns
+        return last + timeout
+
+    def check(self, now_ns: int, peer_heartbeat_ns: int | None) -> tuple[Fault, str] | None:
+        due = self.deadline_ns(peer_heartbeat_ns)
+        if due is None or now_ns < due:
             return None
-        self.counters, kind = self.counters.check(arbitration_id, frame.counter)
-        if kind is not None:
-            self.rejects[str(kind)] += 1
-            return None
-        return frame
-
-    @property
-    def total(self) -> int:
-        return sum(self.rejects.values())
+        assert self.sup.peer_timeout_ns is not None
+        return Fault.HEARTBEAT_TIMEOUT, (f"no heartbeat from the peer for "
+                                         f"{self.sup.peer_timeout_ns / 1e6:g} ms")
 
 
-class TxSeq:
-    """The next E2E counter of each stream this node sends."""
-
-    __slots__ = ("_next",)
-
-    def __init__(self) -> None:
-        self._next: dict[int, int] = {}
-
-    def take(self, arbitration_id: int) -> int:
-        c = self._next.get(arbitration_id, 0)
-        self._next[arbitration_id] = (c + 1) & 0xF
-        return c
+@contextlib.contextmanager
+def internal_fault(on_error: Callable[[Exception], None]) -> Iterator[None]:
+    """A bug in a node's loop (any Exception): ``on_error`` puts the node in its safe state
+    and tells the peer (fault INTERNAL), as far as it still can; then the error propagates."""
+    try:
+        yield
+    except Exception as e:
+        with contextlib.suppress(Exception):
+            on_error(e)
+        raise
 
 
-class StopFlag:
-    """Set (with a reason) to ask a runner loop to stop cleanly; loops poll ``bool(flag)``."""
+class HeartbeatSchedule:
+    """When a node sends its heartbeat: every period_ns, and at once after a state change."""
 
-    __slots__ = ("reason",)
+    __slots__ = ("period_ns", "next_ns")
 
-    def __init__(self) -> None:
-        self.reason: str | None = None
+    def __init__(self, period_ns: int, start_ns: int) -> None:
+        self.period_ns = period_ns
+        self.next_ns = start_ns
 
-    def set(self, reason: str) -> None:
-        if self.reason is None:
-            self.reason = reason
+    def due(self, now_ns: int, changed: bool) -> bool:
+        """True (and the next beat scheduled) when a heartbeat should go out at now_ns."""
+        if changed or now_ns >= self.next_ns:
+            self.next_ns = now_ns + self.period_ns
+            return True
+        return False
 
-    def __bool__(self) -> bool:
-        return self.reason is not None
+
+def send_all(send: Callable[..., bool], frames: Iterable[tuple[int, bytes]], deadline_ns: int) -> None:
+    """Send each frame with the same deadline (the cycle's send budget)."""
+    for f in frames:
+        send(f[0], f[1], deadline_ns)
 
 
-def stop_on_signals(flag: StopFlag) -> Callable[[], None]:
-    """SIGINT and SIGTERM set ``flag`` instead of killing the process; -> restore()."""
-    def handler(signum: int, _frame: FrameType | None) -> None:
-        flag.set(signal.Signals(signum).name)
+class Tapped:
+    """A FrameTransport that reports every frame to ``frames`` (the recorder) as it passes:
+    t_ns on the monotonic clock, the bus arrival stamp for rx, when send() returned for tx.
+    A plain pass-through when ``frames`` is None."""
 
-    old: dict[int, Any] = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        old[sig] = signal.signal(sig, handler)
+    __slots__ = ("inner", "name", "stats", "send", "recv", "poll")
 
-    def restore() -> None:
-        for s, h in old.items():
-            signal.signal(s, h)
+    def __init__(self, inner: FrameTransport, frames: FrameSink | None, now_ns: Callable[[], int]) -> None:
+        self.inner, self.name, self.stats = inner, inner.name, inner.stats
+        send, recv, poll = inner.send, inner.recv, inner.poll
+        if frames is None:
+            self.send, self.recv, self.poll = send, recv, poll
+            return
 
-    return restore
+        def send_(arbitration_id: int, data: bytes, deadline_ns: int | None = None) -> bool:
+            ok = send(arbitration_id, data, deadline_ns)
+            if ok:
+                frames(now_ns(), arbitration_id, data, "tx")
+            return ok
+
+        def recv_(timeout_s: float | None) -> RxFrame | None:
+            rx = recv(timeout_s)
+            if rx is not None:
+                frames(rx.stamp_ns, rx.arbitration_id, rx.data, "rx")
+            return rx
+
+        def poll_(rx_ns: int) -> RxFrame | None:
+            rx = poll(rx_ns)
+            if rx is not None:
+                frames(rx.stamp_ns, rx.arbitration_id, rx.data, "rx")
+            return rx
+
+        self.send, self.recv, self.poll = send_, recv_, poll_
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+def bus_line(tr: dict[str, Any]) -> str:
+    """The summary line of a transport's counters."""
+    return (f"  bus: sent {tr['tx_frames']}, send errors {format_counts(tr['tx_errors'])}, "
+            f"retries {tr['tx_retries']}, dropped {tr['tx_dropped']}; received "
+            f"{tr['rx_frames']}, filtered {format_counts(tr['rx_dropped'])}")
 
 
 def format_counts(counts: dict[str, int]) -> str:

@@ -1,124 +1,155 @@
 """The controller as a CAN node: its state machine (ControllerNode) and its two runners.
 
-ControllerNode (no I/O, no clock) validates received frames (a COMMAND or CONTROLLER_STATUS
-on the bus that this node did not send is a spoof: FOREIGN_SENDER), keeps the newest SENSOR,
-PLANT_TRUTH and PLANT_STATUS, and builds COMMAND / CONTROLLER_STATUS frames:
+ControllerNode (no I/O, no clock) speaks to the actuator through a drive (hil.drives; the
+bench's by default), keeps the newest measurement and supervises the peer:
 
-    INIT --first valid SENSOR--> RUNNING --no valid SENSOR for sensor_timeout--> SAFE_STOP
-    (fault SENSOR_TIMEOUT); a clean stop (SIGINT/SIGTERM) is SAFE_STOP, fault OPERATOR_STOP.
-    In SAFE_STOP every COMMAND is mode SAFE_STOP with 0 N.
+    INIT --first measurement--> RUNNING --any fault below--> SAFE_STOP (latched, first cause
+    kept as the reason, said as an event): SENSOR_TIMEOUT (no measurement for
+    sensor_timeout), HEARTBEAT_TIMEOUT (no actuator heartbeat for supervision.peer_timeout_ns),
+    BAD_FRAME_LIMIT (too many rejected frames, or any frame with this node's own id: a second
+    controller on the bus), ACTUATOR_FAULT (the actuator reports a safe state or a fault),
+    NUMERICAL (the controller's state went non-finite), INTERNAL (a bug in the loop);
+    a clean stop (SIGINT/SIGTERM) is OPERATOR_STOP. In SAFE_STOP every set-point is the safe one.
 
-The control math stays in ``controller``: the runners call ``controller.step(state, y, t)``
-and nothing else of it.
+On a fault the run ends (exit 1) with the reason, the controller frozen (no step after it);
+an ACTUATOR_FAULT under OnActuatorFault.WAIT holds instead: no step, the safe set-point each
+cycle, until ``rearm`` is set (SIGUSR1), then the drive's re-arm until the actuator says it
+left its safe state, then control resumes from the frozen state.
 
-* ``run_lockstep``: one step per new SENSOR sample, as fast as the bus allows, with
+The control math stays in ``controller``: the one per-cycle path is hil.cycle.ControlLoop.
+
+* ``run_lockstep``: one step per new measurement sample, as fast as the bus allows, with
   ``t = k * period_s`` and the decoded angle, exactly as ``hil.lockstep.run_case`` — so the
   commands are bit-identical to the in-process simulation. A re-sent SENSOR for the sample
   already answered gets the same command again (new counter).
 * ``run_realtime``: a fixed-rate loop on absolute monotonic deadlines
-  (hil.realtime.FixedRateSchedule; overrun policy: skip to the next slot, counted). Its phase
-  is locked to the sensor stream: from the first 50 SENSOR frames (or those of the first 60
+  (hil.realtime.FixedRateSchedule; overrun policy: skip to the next slot, counted). It first
+  drops what the socket buffered before it was ready (``flushed``), then locks its phase to
+  the fresh sensor stream: from the first 50 SENSOR frames (or those of the first 60
   periods), the earliest arrival relative to the sample grid, plus phase * period, so the
-  fresh sample is normally there when the loop wakes. Each slot: drain the socket, take
-  the newest valid SENSOR, step with ``t = slot * period_s``, send COMMAND (answering that
-  sample), record the cycle's timing.
+  fresh sample is normally there when the loop wakes (sample 0 followed by two silent
+  periods ends the lock too: a plant that answers commands rather than streaming). A stream
+  that stops for longer than the sensor timeout while locking (a plant still starting, a
+  stalled machine) restarts the lock (``relocks``; the drive forgets its plausibility
+  reference), so the loop starts on a steady stream or not at all (the start timeout). Each slot: drain the socket, take the
+  newest valid measurement (stale when its bus stamp is older than a period, or already
+  used), step with ``t = slot * period_s``, send the set-point (answering that sample),
+  record the cycle's timing. With ``sensor_wait_ns`` (and a small phase) a slot whose
+  measurement is not there yet waits for it up to that long after the slot's due time, so
+  the command follows the sample at once instead of a phase later.
 
-Both runners hand a ``hil.cycle.CycleRecord`` per cycle to ``sink`` if one is given, and every
-frame received or sent to ``frames(t_ns, arbitration_id, data, "rx" | "tx")`` if one is given
-(t_ns on the monotonic clock: the bus arrival stamp for rx, the time send() returned for tx);
-neither may block or do I/O (the recorder's ``cycle`` and ``frame`` are deque appends).
+Both runners hand a ``hil.cycle.CycleRecord`` per stepped cycle to ``sink`` if one is given,
+every frame received or sent to ``frames(t_ns, arbitration_id, data, "rx" | "tx")`` if one is
+given (t_ns on the monotonic clock: the bus arrival stamp for rx, the time send() returned for
+tx), and every node event to ``events(kind, message, code, cycle)``; none may block (the
+recorder's ``cycle``, ``frame`` and ``event`` are deque appends).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from array import array
 from dataclasses import dataclass, field
+from enum import Enum
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from controller.protocol import Controller
-from controller.protocol import Status as CtlStatus
+from controller.protocol import NUMERICAL, Controller
 from hil.clock import MONOTONIC, Clock
-from hil.cycle import CycleRecord, CycleTiming
+from hil.cycle import ControlLoop, CycleRecord, CycleTiming
+from hil.drives import ActuatorConfig, Drive, Frame, Measurement, Pacing, controller_drive
+from hil.drives.bench import BenchDrive
 from hil.errors import ConfigError
 from hil.nodes.common import (
-    CONTROLLER_STATUS_PERIOD_NS,
+    SEND_BUDGET_NS,
+    FrameSink,
+    HeartbeatSchedule,
+    PeerSupervisor,
     RunMode,
-    RxCheck,
-    StopFlag,
-    TxSeq,
+    Supervision,
+    Tapped,
+    bus_line,
+    float_trace,
     format_counts,
+    int_trace,
+    internal_fault,
+    send_all,
 )
-from hil.protocol import (
-    COMMAND_ID,
-    CONTROLLER_STATUS_ID,
-    Command,
-    Fault,
-    Mode,
-    Node,
-    NodeState,
-    Sensor,
-    Status,
-    Truth,
-    encode_command,
-    encode_status,
-)
+from hil.protocol import Fault, NodeState
+from hil.signals import StopFlag
 from hil.realtime import FixedRateSchedule, format_stats, quiet, stats_us
 from hil.transport import FrameTransport, RxFrame
 
-OWN_IDS = frozenset({COMMAND_ID, CONTROLLER_STATUS_ID})
 PHASE_LOCK_SAMPLES = 50     # real time: SENSOR frames that fix the loop's phase, or as many
-PHASE_LOCK_PERIODS = 60     # as arrive within this many periods (or until 2 periods silent)
+PHASE_LOCK_PERIODS = 60     # as arrive within this many periods
 Sink = Callable[[CycleRecord], None]
-FrameSink = Callable[[int, int, bytes, str], None]
+
+
+class OnActuatorFault(Enum):
+    """What the controller does when the actuator reports a safe state or a fault."""
+
+    STOP = "stop"      # freeze, send the safe set-point, end the run (exit 1) with the reason
+    WAIT = "wait"      # freeze and send the safe set-point until an explicit re-arm (SIGUSR1)
+
+
+EventSink = Callable[[str, str, int, int], None]    # (kind, message, code, cycle)
 
 
 class ControllerNode:
-    """The controller's protocol state machine; see the module docstring. Times in ns."""
+    """The controller's node state machine over a drive; see the module docstring. Times in ns."""
 
-    def __init__(self, sensor_timeout_ns: int) -> None:
+    def __init__(self, sensor_timeout_ns: int, drive: Drive | None = None,
+                 supervision: Supervision = Supervision(),
+                 events: EventSink | None = None) -> None:
         if sensor_timeout_ns <= 0:
             raise ConfigError(f"sensor timeout must be > 0, got {sensor_timeout_ns} ns")
         self.sensor_timeout_ns = sensor_timeout_ns
-        self.rx = RxCheck(OWN_IDS)
-        self.tx = TxSeq()
+        self.drive: Drive = BenchDrive() if drive is None else drive
+        self.peer = PeerSupervisor(supervision)
+        self.events = events
         self.state = NodeState.INIT
         self.fault = Fault.NONE
-        self.sensor: Sensor | None = None     # newest valid SENSOR
-        self.sensor_ns = 0                    # when it was received (clock)
-        self.sensor_stamp_ns = 0              # its bus arrival time
-        self.fresh = False                    # a SENSOR arrived since take_sensor()
-        self.sensors = 0                      # valid SENSOR frames received
-        self.truth: Truth | None = None
-        self.plant_status: Status | None = None
-        self.clamped: dict[str, int] = {}
+        self.reason: str | None = None         # why the node stopped controlling (first cause)
+        self.cycle = 0                         # the runner's current cycle, for events
+        self.sensor: Measurement | None = None   # newest measurement
+        self.sensor_ns = 0                    # its bus arrival stamp (freshness is judged by it)
+        self.sensor_stamp_ns = 0              # the same stamp (the timing record's field)
+        self.fresh = False                    # a measurement arrived since take_sensor()
+        self.sensors = 0                      # measurements received
         self.changed = True
 
-    def on_frame(self, rx: RxFrame) -> Sensor | Truth | Status | None:
-        frame = self.rx.check(rx.arbitration_id, rx.data)
-        if frame is None:
-            return None
-        if isinstance(frame, Sensor):
-            self.sensor = frame
-            self.sensor_ns = rx.rx_ns
-            self.sensor_stamp_ns = rx.stamp_ns
-            self.fresh = True
-            self.sensors += 1
-            if self.state is NodeState.INIT:
-                self._set(NodeState.RUNNING)
-            return frame
-        if isinstance(frame, Truth):
-            self.truth = frame
-            return frame
-        if isinstance(frame, Status):
-            self.plant_status = frame
-            return frame
-        return None  # pragma: no cover - OWN_IDS covers the rest
+    @property
+    def rejects(self) -> Any:
+        return self.drive.rejects
 
-    def take_sensor(self) -> tuple[Sensor | None, bool]:
-        """(newest sensor, whether it is new since the last call)."""
+    @property
+    def clamped(self) -> Any:
+        return self.drive.clamped
+
+    def on_frame(self, rx: RxFrame) -> Measurement | None:
+        drive = self.drive
+        before = drive.rejected
+        m = drive.on_frame(rx)
+        if drive.rejected != before:
+            trip = self.peer.rejected(rx.rx_ns, drive.rejects)
+            if trip is not None:
+                self.fail(*trip)
+        if m is None:
+            return None
+        self.sensor = m
+        self.sensor_ns = rx.stamp_ns
+        self.sensor_stamp_ns = rx.stamp_ns
+        self.fresh = True
+        self.sensors += 1
+        if self.state is NodeState.INIT:
+            self._set(NodeState.RUNNING)
+            self.peer.arm(rx.rx_ns)
+        return m
+
+    def take_sensor(self) -> tuple[Measurement | None, bool]:
+        """(newest measurement, whether it is new since the last call)."""
         fresh, self.fresh = self.fresh, False
         return self.sensor, fresh
 
@@ -131,8 +162,45 @@ class ControllerNode:
         due = self.sensor_deadline_ns()
         if due is None or now_ns < due:
             return False
-        self.safe_stop(Fault.SENSOR_TIMEOUT)
+        self.fail(Fault.SENSOR_TIMEOUT, f"sensor timeout: no valid SENSOR for "
+                                        f"{self.sensor_timeout_ns / 1e6:g} ms")
         return True
+
+    def supervise(self, now_ns: int, sensor_timeout: bool = True) -> None:
+        """The per-cycle checks: sensor timeout (real time; lockstep judges progress itself),
+        the peer's heartbeat, the actuator's state."""
+        if self.state is not NodeState.RUNNING:
+            return
+        if sensor_timeout and self.check_sensor_timeout(now_ns):
+            return
+        trip = self.peer.check(now_ns, self.drive.peer_heartbeat_ns)
+        if trip is not None:
+            self.fail(*trip)
+            return
+        st = self.drive.status()
+        if st.safe:
+            self.fail(Fault.ACTUATOR_FAULT,
+                      f"the actuator reported {st.state.name} (fault {st.fault.name}"
+                      f"{', ' + st.detail if st.detail else ''}); adaptation frozen")
+
+    def fail(self, fault: Fault, reason: str) -> None:
+        """Stop controlling: safe state, the first cause kept as the reason, an event logged."""
+        if self.reason is None:
+            self.reason = reason
+        if self.state is not NodeState.SAFE_STOP:
+            self.safe_stop(fault)
+            self.event(fault.name, reason, int(fault))
+
+    def event(self, kind: str, message: str, code: int = 0) -> None:
+        if self.events is not None:
+            self.events(kind, message, code, self.cycle)
+
+    def resume(self) -> None:
+        """After an explicit re-arm that the actuator confirmed: control again."""
+        self.reason = None
+        self.fault = Fault.NONE
+        self._set(NodeState.RUNNING)
+        self.event("REARMED", "the actuator was re-armed; control resumes with the frozen state")
 
     def safe_stop(self, fault: Fault) -> None:
         if self.fault is Fault.NONE:
@@ -144,22 +212,15 @@ class ControllerNode:
             self.state = state
             self.changed = True
 
-    def command_frame(self, force_n: float, cycle: int) -> tuple[int, bytes]:
-        """COMMAND answering sample ``cycle``: RUN with force_n, or SAFE_STOP (0 N) when stopped."""
+    def command_frames(self, force_n: float, sample: int) -> Sequence[Frame]:
+        """The set-point answering ``sample``: force_n, or the safe set-point once stopped."""
         if self.state is NodeState.SAFE_STOP:
-            cmd = Command(0.0, Mode.SAFE_STOP, cycle & 0xFFFF, self.tx.take(COMMAND_ID))
-        else:
-            cmd = Command(force_n, Mode.RUN, cycle & 0xFFFF, self.tx.take(COMMAND_ID))
-        res = encode_command(cmd)
-        for name in res.clamped:
-            self.clamped[name] = self.clamped.get(name, 0) + 1
-        return res.arbitration_id, res.data
+            return self.drive.safe_setpoint(sample)
+        return self.drive.setpoint(force_n, sample)
 
-    def status_frame(self) -> tuple[int, bytes]:
-        res = encode_status(Status(Node.CONTROLLER, self.state, self.fault, self.rx.total,
-                                   self.tx.take(CONTROLLER_STATUS_ID)))
+    def status_frames(self) -> Sequence[Frame]:
         self.changed = False
-        return res.arbitration_id, res.data
+        return self.drive.heartbeat(self.state, self.fault)
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,8 +231,10 @@ class ControllerParams:
     sensor_timeout_ns: int
     start_timeout_ns: int = 30_000_000_000   # wait this long for the first SENSOR
     phase: float = 0.5              # real time: slot 0 = first SENSOR arrival + phase * period
-    status_period_ns: int = CONTROLLER_STATUS_PERIOD_NS
-    safe_stop_repeats: int = 3      # SAFE_STOP commands sent when stopping
+    sensor_wait_ns: int = 0         # real time: no new SENSOR at the wake -> wait this long for it
+    status_period_ns: int | None = None   # heartbeat period (default: the drive's)
+    supervision: Supervision = Supervision()
+    on_actuator_fault: OnActuatorFault = OnActuatorFault.STOP
 
     def __post_init__(self) -> None:
         if not self.period_s > 0:
@@ -184,10 +247,19 @@ class ControllerParams:
             raise ConfigError(f"--start-timeout-s must be > 0, got {self.start_timeout_ns / 1e9:g}")
         if not 0.0 <= self.phase < 1.0:
             raise ConfigError(f"--phase must be in [0, 1), got {self.phase!r}")
+        if not 0 <= self.sensor_wait_ns < self.period_ns:
+            raise ConfigError(f"--sensor-wait must be in [0, 1) periods, got "
+                              f"{self.sensor_wait_ns} ns")
 
     @property
     def period_ns(self) -> int:
         return round(self.period_s * 1e9)
+
+    @property
+    def max_gap_samples(self) -> int:
+        """Measurements further apart than this are implausible: the sensor timeout (plus two
+        periods) would have stopped the node first."""
+        return min(self.sensor_timeout_ns // self.period_ns + 2, (1 << 15) - 1)
 
 
 @dataclass
@@ -198,17 +270,20 @@ class ControllerRun:
     bus: str
     reason: str = ""
     exit_code: int = 0
-    cycle: list[int] = field(default_factory=list)
-    sample: list[int] = field(default_factory=list)
-    y: list[float] = field(default_factory=list)
-    u: list[float] = field(default_factory=list)           # the controller's command
-    scheduled_ns: list[int] = field(default_factory=list)
-    woke_ns: list[int] = field(default_factory=list)
-    sensor_rx_ns: list[int] = field(default_factory=list)
-    command_tx_ns: list[int] = field(default_factory=list)
-    compute_ns: list[int] = field(default_factory=list)
-    overrun: list[bool] = field(default_factory=list)
-    stale: int = 0                 # real time: cycles without a new SENSOR (previous one used)
+    cycle: array = field(default_factory=int_trace)
+    sample: array = field(default_factory=int_trace)
+    y: array = field(default_factory=float_trace)
+    u: array = field(default_factory=float_trace)           # the controller's command
+    scheduled_ns: array = field(default_factory=int_trace)
+    woke_ns: array = field(default_factory=int_trace)
+    sensor_rx_ns: array = field(default_factory=int_trace)
+    command_tx_ns: array = field(default_factory=int_trace)
+    compute_ns: array = field(default_factory=int_trace)
+    overrun: array = field(default_factory=int_trace)
+    stale: int = 0                 # real time: cycles without a fresh measurement (by bus stamp)
+    flushed: int = 0               # real time: frames buffered before the loop, dropped unread
+    relocks: int = 0               # real time: phase locks restarted on a broken stream
+    held: int = 0                  # cycles answered with the held (safe / re-arm) set-point
     resent: int = 0                # lockstep: commands re-sent for a re-sent SENSOR
     out_of_sequence: int = 0       # lockstep: SENSOR samples neither expected nor the last
     numerical: int = 0             # cycles whose diagnostics flagged NUMERICAL
@@ -216,8 +291,9 @@ class ControllerRun:
     skipped: int = 0
     node: ControllerNode | None = None
     transport: dict[str, Any] = field(default_factory=dict)
+    end_ns: int | None = None      # clock time the run ended (its safe stop / bring-down began)
 
-    def _record(self, k: int, sensor: Sensor, u: float, timing: CycleTiming) -> None:
+    def _record(self, k: int, sensor: Measurement, u: float, timing: CycleTiming) -> None:
         self.cycle.append(k)
         self.sample.append(sensor.sample)
         self.y.append(sensor.angle_rad)
@@ -242,11 +318,12 @@ class ControllerRun:
             "sensor_to_command_us": stats_us(tx - rx), "overruns": self.overruns,
             "skipped_slots": self.skipped, "stale_sensor_cycles": self.stale,
             "commands_resent": self.resent, "out_of_sequence": self.out_of_sequence,
-            "numerical": self.numerical, "transport": self.transport,
+            "flushed_at_start": self.flushed, "phase_relocks": self.relocks, "held_cycles": self.held,
+            "numerical": self.numerical, "transport": self.transport, "end_ns": self.end_ns,
         }
         if node is not None:
             d.update({"state": node.state.name, "fault": node.fault.name,
-                      "sensors": node.sensors, "rejected": dict(node.rx.rejects),
+                      "sensors": node.sensors, "rejected": dict(node.rejects),
                       "clamped": dict(node.clamped)})
         return d
 
@@ -263,16 +340,15 @@ class ControllerRun:
                  format_stats("SENSOR rx -> COMMAND tx", s["sensor_to_command_us"])]
         if self.mode is RunMode.REALTIME:
             lines.append(f"  overruns {s['overruns']} (slots skipped {s['skipped_slots']}), "
-                         f"cycles without a new sensor frame {s['stale_sensor_cycles']}")
+                         f"cycles without a new sensor frame {s['stale_sensor_cycles']}, phase "
+                         f"relocks {s['phase_relocks']}")
         else:
             lines.append(f"  commands re-sent {s['commands_resent']}, out-of-sequence sensor "
                          f"frames {s['out_of_sequence']}")
         lines.append(f"  frames rejected: {format_counts(s.get('rejected', {}))}; values clamped: "
                      f"{format_counts(s.get('clamped', {}))}; numerical cycles {s['numerical']}")
         if tr:
-            lines.append(f"  bus: sent {tr['tx_frames']}, send errors {format_counts(tr['tx_errors'])}, "
-                         f"retries {tr['tx_retries']}, dropped {tr['tx_dropped']}; received "
-                         f"{tr['rx_frames']}, filtered {format_counts(tr['rx_dropped'])}")
+            lines.append(bus_line(tr))
         return lines
 
     def save_trace(self, path: str | Path) -> None:
@@ -286,255 +362,417 @@ class ControllerRun:
                  overrun=np.asarray(self.overrun, dtype=bool))
 
 
-def _tap(transport: FrameTransport, frames: FrameSink | None, now_ns: Callable[[], int]
-         ) -> tuple[Callable[..., bool], Callable[[float | None], RxFrame | None],
-                    Callable[[int], RxFrame | None]]:
-    """transport's (send, recv, poll), reporting every frame to ``frames`` when given."""
-    send, recv, poll = transport.send, transport.recv, transport.poll
-    if frames is None:
-        return send, recv, poll
-
-    def send_(arbitration_id: int, data: bytes, deadline_ns: int | None = None) -> bool:
-        ok = send(arbitration_id, data, deadline_ns)
-        if ok:
-            frames(now_ns(), arbitration_id, data, "tx")
-        return ok
-
-    def recv_(timeout_s: float | None) -> RxFrame | None:
-        rx = recv(timeout_s)
-        if rx is not None:
-            frames(rx.stamp_ns, rx.arbitration_id, rx.data, "rx")
-        return rx
-
-    def poll_(rx_ns: int) -> RxFrame | None:
-        rx = poll(rx_ns)
-        if rx is not None:
-            frames(rx.stamp_ns, rx.arbitration_id, rx.data, "rx")
-        return rx
-
-    return send_, recv_, poll_
-
-
-def _truth(node: ControllerNode) -> tuple[float, float] | None:
-    t = node.truth
-    return None if t is None else (t.x1_rad, t.x2_rad_s)
-
-
-def _finish(run: ControllerRun, node: ControllerNode, transport: FrameTransport, clock: Clock,
-            params: ControllerParams, cycle: int, stopping: bool,
-            send: Callable[..., bool] | None = None) -> None:
-    """Send SAFE_STOP (when stopping) and a last status; fill in the counters."""
-    send = transport.send if send is None else send
+def _finish(run: ControllerRun, node: ControllerNode, io: Tapped, clock: Clock,
+            sample: int, stopping: bool) -> None:
+    """Bring the actuator down (when the run ends early) and send a last heartbeat; fill in
+    the counters."""
     now = clock.now_ns()
-    if stopping:
-        for _ in range(params.safe_stop_repeats):
-            send(*node.command_frame(0.0, cycle), now + 20_000_000)
-    send(*node.status_frame(), now + 20_000_000)
-    run.transport = transport.stats.as_dict()
+    run.end_ns = now
+    if stopping or _sync_paced(node.drive):   # CANopen: always quick stop + NMT pre-operational
+        node.drive.bring_down(io, now + SEND_BUDGET_NS * 25, sample)
+    send_all(io.send, node.status_frames(), now + SEND_BUDGET_NS)
+    run.transport = io.stats.as_dict()
 
 
-def _numerical(status: int) -> bool:
-    return bool(status & CtlStatus.NUMERICAL)
+def _internal(node: ControllerNode, io: Tapped, clock: Clock, e: Exception) -> None:
+    node.fail(Fault.INTERNAL, f"internal error: {e!r}")
+    now = clock.now_ns()
+    node.drive.bring_down(io, now + SEND_BUDGET_NS, node.sensor.sample if node.sensor else 0)
+    send_all(io.send, node.status_frames(), now + SEND_BUDGET_NS)
+
+
+def _sync_paced(drive: Drive) -> bool:
+    """The drive's cycle is paced by the controller's SYNC (CANopen), not by the plant."""
+    return getattr(drive, "paced_by", Pacing.PLANT) is Pacing.SYNC
+
+
+def _setup(transport: FrameTransport, params: ControllerParams, clock: Clock, mode: RunMode,
+           drive: Drive | None, events: EventSink | None, frames: FrameSink | None
+           ) -> tuple[ControllerNode, ControllerRun, Tapped]:
+    if drive is None:
+        drive = controller_drive(ActuatorConfig(), params.period_s, params.max_gap_samples)
+    node = ControllerNode(params.sensor_timeout_ns, drive, params.supervision, events)
+    return node, ControllerRun(mode, transport.name, node=node), Tapped(transport, frames, clock.now_ns)
+
+
+class _Hold:
+    """OnActuatorFault.WAIT: frozen (no controller step) and answering with the safe set-point
+    until the operator asks for a re-arm (``rearm`` set, e.g. by SIGUSR1); then the drive's
+    re-arm frames until the actuator reports it left the safe state, then control resumes."""
+
+    __slots__ = ("node", "rearm", "sent")
+
+    def __init__(self, node: ControllerNode, rearm: StopFlag | None) -> None:
+        self.node, self.rearm, self.sent = node, rearm, False
+        node.event("HOLD", "waiting for an explicit re-arm (SIGUSR1); adaptation frozen")
+
+    def answer(self, sample: int) -> Sequence[Frame]:
+        """The frames answering measurement ``sample`` while held."""
+        node = self.node
+        if not self.sent and self.rearm:
+            self.sent = True
+            node.event("REARM", f"re-arm requested ({self.rearm.reason})")
+        return node.drive.rearm(sample) if self.sent else node.drive.safe_setpoint(sample)
+
+    def released(self) -> bool:
+        """The actuator confirmed the re-arm: control again (the caller drops the hold)."""
+        if self.sent and not self.node.drive.status().safe:
+            if self.rearm is not None:
+                self.rearm.reason = None
+            self.node.resume()
+            return True
+        return False
+
+
+def _numerical(cycle: int) -> str:
+    return (f"the controller's state went non-finite at cycle {cycle} (it commanded 0 N and "
+            "held its state)")
+
+
+def _stop_or_hold(run: ControllerRun, node: ControllerNode, params: ControllerParams,
+                  rearm: StopFlag | None) -> _Hold | None:
+    """The node stopped controlling: hold (an actuator fault under WAIT) or end the run."""
+    if node.fault is Fault.ACTUATOR_FAULT and params.on_actuator_fault is OnActuatorFault.WAIT:
+        return _Hold(node, rearm)
+    run.reason = f"{node.reason}; safe stop sent"
+    run.exit_code = 1
+    return None
 
 
 @quiet
 def run_lockstep(transport: FrameTransport, controller: Controller, params: ControllerParams, *,
                  clock: Clock = MONOTONIC, stop: StopFlag | None = None,
-                 sink: Sink | None = None, frames: FrameSink | None = None) -> ControllerRun:
-    """One controller step per new SENSOR sample, as run_case does it."""
+                 sink: Sink | None = None, frames: FrameSink | None = None,
+                 drive: Drive | None = None, events: EventSink | None = None,
+                 rearm: StopFlag | None = None) -> ControllerRun:
+    """One controller step per new measurement sample, as run_case does it."""
     stop = stop if stop is not None else StopFlag()
-    node = ControllerNode(params.sensor_timeout_ns)
-    run = ControllerRun(RunMode.LOCKSTEP, transport.name, node=node)
-    dt = params.period_s
-    n = params.steps
-    now_ns = clock.now_ns
-    send, recv, _ = _tap(transport, frames, now_ns)
-    budget = 20_000_000
-    state: Any = None
-    last_cmd = (0.0, 0)
-    k = 0
-    start = now_ns()
-    give_up = start + params.start_timeout_ns
-    next_status = start
-    progress_ns = start
-    stopping = True
-    while k < n:
-        if stop:
-            node.safe_stop(Fault.OPERATOR_STOP)
-            run.reason = f"stopped by {stop.reason}"
-            break
-        now = now_ns()
-        # in lockstep only a SENSOR of the expected sample (or a re-send of the last one)
-        # counts as progress: a plant that restarted or skipped samples times out too
-        if node.state is NodeState.RUNNING and now >= progress_ns + params.sensor_timeout_ns:
-            node.safe_stop(Fault.SENSOR_TIMEOUT)
-            run.reason = (f"sensor timeout: no valid SENSOR for the expected sample for "
-                          f"{params.sensor_timeout_ns / 1e6:g} ms; safe stop sent")
-            run.exit_code = 1
-            break
-        if node.changed or now >= next_status:
-            send(*node.status_frame(), now + budget)
-            next_status = now + params.status_period_ns
-        if node.state is NodeState.INIT:
-            if now >= give_up:
-                run.reason = (f"no valid SENSOR within {params.start_timeout_ns / 1e9:g} s "
-                              "of the start")
-                run.exit_code = 1
-                stopping = False
+    node, run, io = _setup(transport, params, clock, RunMode.LOCKSTEP, drive, events, frames)
+    with internal_fault(lambda e: _internal(node, io, clock, e)):
+        drive = node.drive
+        loop = ControlLoop(controller, sink)
+        dt = params.period_s
+        n = params.steps
+        mod = drive.sample_modulus
+        now_ns = clock.now_ns
+        send, recv = io.send, io.recv
+        budget = SEND_BUDGET_NS
+        last_cmd = (0.0, 0)
+        hold: _Hold | None = None
+        k = 0
+        start = now_ns()
+        give_up = start + params.start_timeout_ns
+        beat = HeartbeatSchedule(params.status_period_ns or drive.heartbeat_period_ns, start)
+        progress_ns = start
+        stopping = True
+        drive.bring_up(io, give_up)
+        sync_paced = _sync_paced(drive)
+        send_all(send, drive.begin_cycle(0), start + budget)
+        cycle_sent_ns = now_ns()
+        resend_ns = 50_000_000            # SYNC-paced: re-send the cycle's SYNC (same counter)
+        while k < n:
+            node.cycle = k
+            if stop:
+                node.fail(Fault.OPERATOR_STOP, f"stopped by {stop.reason}")
+                run.reason = f"stopped by {stop.reason}"
                 break
-            deadline = min(next_status, give_up)
+            now = now_ns()
+            # in lockstep only a measurement of the expected sample (or a re-send of the last one)
+            # counts as progress: a plant that restarted or skipped samples times out too
+            if node.state is NodeState.RUNNING and now >= progress_ns + params.sensor_timeout_ns:
+                node.fail(Fault.SENSOR_TIMEOUT, f"sensor timeout: no valid SENSOR for the expected "
+                                                f"sample for {params.sensor_timeout_ns / 1e6:g} ms")
+            else:
+                node.supervise(now, sensor_timeout=False)
+            if hold is None and node.reason is not None:
+                hold = _stop_or_hold(run, node, params, rearm)
+                if hold is None:
+                    break
+            elif hold is not None:
+                trip = node.peer.check(now, drive.peer_heartbeat_ns)
+                if trip is not None:
+                    run.reason, run.exit_code = f"{trip[1]} while waiting for a re-arm", 1
+                    break
+            if beat.due(now, node.changed):
+                send_all(send, node.status_frames(), now + budget)
+            if sync_paced and now >= cycle_sent_ns + resend_ns:
+                send_all(send, drive.begin_cycle(k), now + budget)
+                cycle_sent_ns = now
+                run.resent += 1
+            if node.state is NodeState.INIT:
+                if now >= give_up:
+                    run.reason = (f"no valid SENSOR within {params.start_timeout_ns / 1e9:g} s "
+                                  "of the start")
+                    run.exit_code = 1
+                    stopping = False
+                    break
+                deadline = min(beat.next_ns, give_up)
+            else:
+                deadline = min(beat.next_ns, progress_ns + params.sensor_timeout_ns)
+            if sync_paced:
+                deadline = min(deadline, cycle_sent_ns + resend_ns)
+            rx = recv(max(deadline - now, 0) * 1e-9)
+            if rx is None:
+                continue
+            m = node.on_frame(rx)
+            if m is None:
+                continue
+            node.fresh = False
+            if sync_paced and hold is None:   # the drive's state rides in the measurement's TPDOs
+                node.supervise(now_ns(), sensor_timeout=False)
+                if node.reason is not None:
+                    continue
+            expected = k % mod
+            if m.sample == expected or (k > 0 and m.sample == (k - 1) % mod):
+                progress_ns = rx.rx_ns
+            if m.sample == expected:
+                if hold is not None:     # frozen: no step, the held answer; the plant still advances
+                    send_all(send, hold.answer(k), now_ns() + budget)
+                    run.held += 1
+                    k += 1
+                    if sync_paced and k < n:
+                        send_all(send, drive.begin_cycle(k), now_ns() + budget)
+                        cycle_sent_ns = now_ns()
+                    if hold.released():
+                        hold = None
+                    continue
+                t0 = now_ns()
+                u, diag = loop.step(m.angle_rad, k * dt)
+                t1 = now_ns()
+                if diag.status & NUMERICAL:
+                    node.fail(Fault.NUMERICAL, _numerical(k))
+                send_all(send, node.command_frames(u, k), t1 + budget)
+                t2 = now_ns()
+                timing = CycleTiming(rx.stamp_ns, rx.rx_ns, rx.stamp_ns, t2, t1 - t0, False)
+                run._record(k, m, u, timing)
+                loop.record(k, timing, diag, drive.truth())
+                last_cmd = (u, k)
+                k += 1
+                if k < n:
+                    send_all(send, drive.begin_cycle(k), t2 + budget)
+                    cycle_sent_ns = now_ns()
+            elif k > 0 and m.sample == (k - 1) % mod:
+                again = node.command_frames(*last_cmd) if hold is None else hold.answer(k - 1)
+                send_all(send, again, now_ns() + budget)
+                run.resent += 1
+            else:
+                run.out_of_sequence += 1
         else:
-            deadline = min(next_status, progress_ns + params.sensor_timeout_ns)
-        rx = recv(max(deadline - now, 0) * 1e-9)
+            run.reason = f"completed {k} cycles"
+            stopping = False
+        run.numerical = loop.numerical
+        _finish(run, node, io, clock, k, stopping)
+        return run
+
+
+def flush(transport: FrameTransport, node: ControllerNode, now_ns: int,
+          clock_ns: Callable[[], int] | None = None, limit: int = 1 << 20) -> int:
+    """Drop what the socket buffered before the loop was ready (bus stamp up to now_ns) ->
+    frames dropped. Frames with the node's own ids are not dropped unseen: old or not, they mean
+    a second sender. It stops at the first frame stamped after now_ns: a reader slower than the
+    stream (a loaded one-vCPU guest) would otherwise never find the socket empty. Each poll is
+    given the clock's time (``clock_ns``): a transport stamps a frame no later than the time it
+    is polled at, so polling at now_ns would stamp every frame "old"."""
+    n = 0
+    own = node.drive.own_ids
+    while n < limit:
+        rx = transport.poll(now_ns if clock_ns is None else clock_ns())
         if rx is None:
-            continue
-        frame = node.on_frame(rx)
-        if not isinstance(frame, Sensor):
-            continue
-        node.fresh = False
-        if frame.sample == (k & 0xFFFF) or (k > 0 and frame.sample == ((k - 1) & 0xFFFF)):
-            progress_ns = rx.rx_ns
-        if frame.sample == (k & 0xFFFF):
-            y = frame.angle_rad
-            if state is None:
-                state = controller.initial_state(y)
-            t0 = now_ns()
-            state, u, diag = controller.step(state, y, k * dt)
-            t1 = now_ns()
-            send(*node.command_frame(u, k), t1 + budget)
-            t2 = now_ns()
-            timing = CycleTiming(rx.stamp_ns, rx.rx_ns, rx.stamp_ns, t2, t1 - t0, False)
-            run._record(k, frame, u, timing)
-            if _numerical(diag.status):
-                run.numerical += 1
-            if sink is not None:
-                sink(CycleRecord(k, timing, diag, _truth(node)))
-            last_cmd = (u, k)
-            k += 1
-        elif k > 0 and frame.sample == ((k - 1) & 0xFFFF):
-            send(*node.command_frame(*last_cmd), now_ns() + budget)
-            run.resent += 1
-        else:
-            run.out_of_sequence += 1
-    else:
-        run.reason = f"completed {k} cycles"
-        stopping = False
-    _finish(run, node, transport, clock, params, k, stopping, send)
-    return run
+            break
+        if rx.stamp_ns > now_ns:    # arrived after the loop was ready: the stream goes on
+            node.on_frame(rx)
+            break
+        n += 1
+        if rx.arbitration_id in own:
+            node.on_frame(rx)
+    return n
 
 
 @quiet
 def run_realtime(transport: FrameTransport, controller: Controller, params: ControllerParams, *,
                  clock: Clock = MONOTONIC, stop: StopFlag | None = None,
-                 sink: Sink | None = None, frames: FrameSink | None = None) -> ControllerRun:
+                 sink: Sink | None = None, frames: FrameSink | None = None,
+                 drive: Drive | None = None, events: EventSink | None = None,
+                 rearm: StopFlag | None = None) -> ControllerRun:
     """The fixed-rate loop: params.steps slots on absolute deadlines after the first SENSOR."""
     stop = stop if stop is not None else StopFlag()
-    node = ControllerNode(params.sensor_timeout_ns)
-    run = ControllerRun(RunMode.REALTIME, transport.name, node=node)
-    dt = params.period_s
-    period_ns = params.period_ns
-    now_ns = clock.now_ns
-    send, recv, poll = _tap(transport, frames, now_ns)
-    start = now_ns()
-    give_up = start + params.start_timeout_ns
-    next_status = start
+    node, run, io = _setup(transport, params, clock, RunMode.REALTIME, drive, events, frames)
+    with internal_fault(lambda e: _internal(node, io, clock, e)):
+        drive = node.drive
+        loop = ControlLoop(controller, sink)
+        dt = params.period_s
+        period_ns = params.period_ns
+        mod = drive.sample_modulus
+        now_ns = clock.now_ns
+        send, recv, poll = io.send, io.recv, io.poll
+        start = now_ns()
+        give_up = start + params.start_timeout_ns
+        beat = HeartbeatSchedule(params.status_period_ns or drive.heartbeat_period_ns, start)
+        drive.bring_up(io, give_up)
+        sync_paced = _sync_paced(drive)
+        # ---- start-up: what the socket buffered before now is old, however it is stamped
+        run.flushed = flush(transport, node, now_ns(), now_ns)
+        fresh_from = now_ns()
 
-    # ---- phase lock: the SENSOR frames of up to PHASE_LOCK_PERIODS periods after the first
-    # one; the earliest arrival relative to the sample grid (sample index * period) marks
-    # where the plant's samples arrive when nothing delays them (the minimum filters out the
-    # frames that a busy machine delivered late: in the UML guest, arrival stamps of some
-    # frames lag by several hundred microseconds).
-    lock: list[tuple[int, int]] = []      # (sample, arrival)
-    lock_until: int | None = None
+        # ---- phase lock: the SENSOR frames of up to PHASE_LOCK_PERIODS periods after the first
+        # fresh one; the earliest arrival relative to the sample grid (sample index * period)
+        # marks where the plant's samples arrive when nothing delays them (the minimum filters
+        # out the frames that a busy machine delivered late: in the UML guest, arrival stamps of
+        # some frames lag by several hundred microseconds). When a stream goes silent for longer
+        # than the sensor timeout the lock starts again: the loop would stop on that silence.
+        lock: list[tuple[int, int]] = []      # (sample, arrival)
+        lock_until: int | None = None
+        broken_ns = params.sensor_timeout_ns
 
-    def locking() -> bool:
-        if lock_until is None:
-            return True
-        now = now_ns()
-        # enough frames, the window is over, or the plant is not streaming (2 periods silent)
-        return (len(lock) < PHASE_LOCK_SAMPLES and now < lock_until
-                and now < lock[-1][1] + 2 * period_ns)
+        def answers_commands() -> bool:
+            """Sample 0 and nothing since: a plant that waits for a command (a lockstep plant)
+            rather than a stream (a streaming plant's index counts the periods it has run)."""
+            return len(lock) == 1 and lock[0][0] == 0
 
-    while locking():
-        if stop:
-            run.reason = f"stopped by {stop.reason} before the loop started"
-            _finish(run, node, transport, clock, params, 0, False, send)
-            return run
-        now = now_ns()
-        if now >= give_up:
-            run.reason = f"no valid SENSOR within {params.start_timeout_ns / 1e9:g} s of the start"
-            run.exit_code = 1
-            _finish(run, node, transport, clock, params, 0, False, send)
-            return run
-        if now >= next_status:
-            send(*node.status_frame(), now + period_ns)
-            next_status = now + params.status_period_ns
-        until = min(next_status, give_up) if lock_until is None else \
-            min(next_status, lock_until, lock[-1][1] + 2 * period_ns)
-        rx = recv(max(until - now, 0) * 1e-9)
-        if rx is not None and isinstance(node.on_frame(rx), Sensor):
-            assert node.sensor is not None
-            lock.append((node.sensor.sample, rx.stamp_ns))
+        def locking() -> bool:
             if lock_until is None:
-                lock_until = rx.stamp_ns + PHASE_LOCK_PERIODS * period_ns
+                return True
+            now = now_ns()
+            if answers_commands() and now >= lock[0][1] + 2 * period_ns:
+                return False
+            return len(lock) < PHASE_LOCK_SAMPLES and now < lock_until   # enough, or window over
 
-    first = lock[0][0]
-    grid = min(t - ((smp - first) & 0xFFFF) * period_ns for smp, t in lock)
-    start_ns = grid + (((lock[-1][0] - first) & 0xFFFF) + 1) * period_ns \
-        + round(params.phase * period_ns)
-    now = now_ns()
-    if start_ns <= now:
-        start_ns += ((now - start_ns) // period_ns + 1) * period_ns
-    sched = FixedRateSchedule(period_ns, start_ns)
-    state: Any = None
-    slot = 0
-    stopping = True
-    while True:
-        slot, due, woke = sched.wait(clock)
-        if slot >= params.steps:
-            run.reason = f"completed {params.steps} slots"
-            break
-        if stop:
-            node.safe_stop(Fault.OPERATOR_STOP)
-            run.reason = f"stopped by {stop.reason}"
-            break
+        while not sync_paced and locking():   # a SYNC-paced drive needs no phase lock
+            if stop:
+                run.reason = f"stopped by {stop.reason} before the loop started"
+                _finish(run, node, io, clock, 0, False)
+                return run
+            now = now_ns()
+            if now >= give_up:
+                run.reason = f"no valid SENSOR within {params.start_timeout_ns / 1e9:g} s of the start" \
+                    if not run.relocks else (f"no steady SENSOR stream within {params.start_timeout_ns / 1e9:g}"
+                                             f" s of the start (the phase lock restarted {run.relocks} times "
+                                             f"on silences over the sensor timeout)")
+                run.exit_code = 1
+                _finish(run, node, io, clock, 0, False)
+                return run
+            if node.reason is not None:     # e.g. a second controller seen while locking
+                run.reason = f"{node.reason}; before the loop started"
+                run.exit_code = 1
+                _finish(run, node, io, clock, 0, False)
+                return run
+            if lock and not answers_commands() and now > lock[-1][1] + broken_ns:   # a stream broke
+                run.relocks += 1
+                node.event("PHASE_RELOCK", f"no SENSOR for {(now - lock[-1][1]) / 1e6:.1f} ms after "
+                           f"{len(lock)} while locking: the lock starts again")
+                lock.clear()
+                lock_until = None
+                drive.resync()
+            if beat.due(now, False):
+                send_all(send, node.status_frames(), now + period_ns)
+            if lock_until is None:
+                until = min(beat.next_ns, give_up)
+            else:
+                silent = 2 * period_ns if answers_commands() else broken_ns + 1
+                until = min(beat.next_ns, lock_until, lock[-1][1] + silent)
+            rx = recv(max(until - now, 0) * 1e-9)
+            if rx is not None:
+                m = node.on_frame(rx)
+                if m is not None and m.stamp_ns >= fresh_from:
+                    lock.append((m.sample, m.stamp_ns))
+                    if lock_until is None:
+                        lock_until = m.stamp_ns + PHASE_LOCK_PERIODS * period_ns
+
+        if sync_paced:                 # the loop's own SYNC paces the drive
+            start_ns = now_ns() + period_ns
+        else:
+            first = lock[0][0]
+            grid = min(t - ((smp - first) % mod) * period_ns for smp, t in lock)
+            start_ns = grid + (((lock[-1][0] - first) % mod) + 1) * period_ns \
+                + round(params.phase * period_ns)
+        now = now_ns()
+        if start_ns <= now:
+            start_ns += ((now - start_ns) // period_ns + 1) * period_ns
+        sched = FixedRateSchedule(period_ns, start_ns)
+        hold: _Hold | None = None
+        last_used = -1                  # bus stamp of the measurement the last step used
         while True:
-            rx = poll(woke)
-            if rx is None:
+            slot, due, woke = sched.wait(clock)
+            node.cycle = slot
+            if slot >= params.steps:
+                run.reason = f"completed {params.steps} slots"
+                node.safe_stop(Fault.NONE)   # a planned end is a commanded stop, not a fault
                 break
-            node.on_frame(rx)
-        if node.check_sensor_timeout(woke):
-            run.reason = (f"sensor timeout: no valid SENSOR for "
-                          f"{params.sensor_timeout_ns / 1e6:g} ms; safe stop sent")
-            run.exit_code = 1
-            break
-        sensor, fresh = node.take_sensor()
-        assert sensor is not None
-        if not fresh:
-            run.stale += 1
-        y = sensor.angle_rad
-        if state is None:
-            state = controller.initial_state(y)
-        t0 = now_ns()
-        state, u, diag = controller.step(state, y, slot * dt)
-        t1 = now_ns()
-        # the cycle budget: a busy bus is retried until 3/4 of the period, then dropped
-        send(*node.command_frame(u, sensor.sample), due + period_ns * 3 // 4)
-        t2 = now_ns()
-        if node.changed or t2 >= next_status:
-            send(*node.status_frame(), due + period_ns * 3 // 4)
-            next_status = t2 + params.status_period_ns
-        overran = sched.finish(t2)
-        timing = CycleTiming(due, woke, node.sensor_stamp_ns, t2, t1 - t0, overran)
-        run._record(slot, sensor, u, timing)
-        if _numerical(diag.status):
-            run.numerical += 1
-        if sink is not None:
-            sink(CycleRecord(slot, timing, diag, _truth(node)))
-    run.overruns, run.skipped = sched.overruns, sched.skipped
-    last = node.sensor.sample if node.sensor is not None else 0
-    if stopping:
-        node.safe_stop(Fault.NONE)   # a planned end is a commanded stop, not a fault
-    _finish(run, node, transport, clock, params, last, stopping, send)
-    return run
-
+            if stop:
+                node.fail(Fault.OPERATOR_STOP, f"stopped by {stop.reason}")
+                run.reason = f"stopped by {stop.reason}"
+                break
+            send_all(send, drive.begin_cycle(slot), due + period_ns // 4)
+            while True:
+                rx = poll(woke)
+                if rx is None:
+                    break
+                node.on_frame(rx)
+            if sync_paced:   # the TPDOs answer this slot's SYNC: wait for them, at most 0.6 period
+                until = due + period_ns * 6 // 10
+                while not node.fresh:
+                    left = until - now_ns()
+                    if left <= 0:
+                        break
+                    rx = recv(left * 1e-9)
+                    if rx is not None:
+                        node.on_frame(rx)
+                if node.sensor is None:      # nothing yet: the first slots of the run
+                    if beat.due(now_ns(), node.changed):
+                        send_all(send, node.status_frames(), due + period_ns * 3 // 4)
+                    run.stale += 1
+                    sched.finish(now_ns())
+                    continue
+            # woken before this period's SENSOR: take it the moment it arrives (bounded wait)
+            elif params.sensor_wait_ns and not node.fresh:
+                until = due + params.sensor_wait_ns
+                while not node.fresh:
+                    left = until - now_ns()
+                    if left <= 0:
+                        break
+                    rx = recv(left * 1e-9)
+                    if rx is not None:
+                        node.on_frame(rx)
+            node.supervise(woke)
+            if hold is None and node.reason is not None:
+                hold = _stop_or_hold(run, node, params, rearm)
+                if hold is None:
+                    break
+            m, fresh = node.take_sensor()
+            assert m is not None
+            budget = due + period_ns * 3 // 4   # a busy bus is retried until 3/4 of the period
+            stepped = hold is None
+            if hold is not None:
+                trip = node.peer.check(woke, drive.peer_heartbeat_ns)
+                if trip is not None:
+                    run.reason, run.exit_code = f"{trip[1]} while waiting for a re-arm", 1
+                    break
+                send_all(send, hold.answer(m.sample), budget)
+                run.held += 1
+                if hold.released():
+                    hold = None
+                t2 = now_ns()
+            else:
+                # fresh = a measurement the loop has not used, that arrived within the last period
+                if not fresh or m.stamp_ns == last_used or m.stamp_ns < due - period_ns:
+                    run.stale += 1
+                last_used = m.stamp_ns
+                t0 = now_ns()
+                u, diag = loop.step(m.angle_rad, slot * dt)
+                t1 = now_ns()
+                if diag.status & NUMERICAL:
+                    node.fail(Fault.NUMERICAL, _numerical(slot))
+                send_all(send, node.command_frames(u, m.sample), budget)
+                t2 = now_ns()
+            if beat.due(t2, node.changed):
+                send_all(send, node.status_frames(), budget)
+            overran = sched.finish(t2)
+            if stepped:
+                timing = CycleTiming(due, woke, node.sensor_stamp_ns, t2, t1 - t0, overran)
+                run._record(slot, m, u, timing)
+                loop.record(slot, timing, diag, drive.truth())
+        run.overruns, run.skipped = sched.overruns, sched.skipped
+        run.numerical = loop.numerical
+        last = node.sensor.sample if node.sensor is not None else 0
+        _finish(run, node, io, clock, last, True)
+        return run

@@ -77,13 +77,13 @@ class Fault(IntEnum):
     BAD_FRAME_LIMIT = 4  # either: too many rejected frames (see RejectKind)
     NUMERICAL = 5  # controller: non-finite or diverging internal state
     OUT_OF_RANGE = 6  # plant: angle/force envelope exceeded
-    DEADLINE_MISSED = 7  # controller: overrun policy says stop
+    ACTUATOR_FAULT = 7  # controller: the actuator reported a safe state or a fault
     OPERATOR_STOP = 8  # either: a human asked for it
     INTERNAL = 9  # either: anything else (a bug)
 
 
 class Node(IntEnum):
-    """Sender of a Status frame; chooses PLANT_STATUS or CONTROLLER_STATUS."""
+    """Sender of a Heartbeat frame; chooses PLANT_STATUS or CONTROLLER_STATUS."""
 
     PLANT = 0
     CONTROLLER = 1
@@ -152,7 +152,7 @@ class Command:
 
 
 @dataclass(frozen=True, slots=True)
-class Status:
+class Heartbeat:
     """PLANT_STATUS or CONTROLLER_STATUS heartbeat (``node`` picks which).
 
     ``rejected`` may exceed 65535 here; the encoder saturates it (and reports the clamp).
@@ -190,7 +190,7 @@ class Truth:
         _check_counter(self.counter)
 
 
-Frame: TypeAlias = Sensor | Command | Status | Truth
+Frame: TypeAlias = Sensor | Command | Heartbeat | Truth
 _T = TypeVar("_T")
 
 
@@ -462,7 +462,7 @@ def _int_getter(f: _Field, bits: int) -> tuple[int, int]:
 
 
 def _make_encoders() -> tuple[Callable[[Sensor], EncodeResult], Callable[[Command], EncodeResult],
-                              Callable[[Status], EncodeResult], Callable[[Truth], EncodeResult]]:
+                              Callable[[Heartbeat], EncodeResult], Callable[[Truth], EncodeResult]]:
     a_raw, a_place = _ANGLE.to_raw, _ANGLE.place
     smp_shift, _ = _int_getter(_SENSOR.fields["sample"], 16)
     s_id, s_did = _SENSOR.frame_id, _SENSOR.data_id
@@ -495,8 +495,8 @@ def _make_encoders() -> tuple[Callable[[Sensor], EncodeResult], Callable[[Comman
         v = (cmd.counter << 8) | (cmd.mode << mode_shift) | f_place(r) | (cmd.cycle << cyc_shift)
         return EncodeResult(c_id, _seal(v, c_did), ("force_n",) if c else ())
 
-    def encode_status(st: Status) -> EncodeResult:
-        """Status -> PLANT_STATUS or CONTROLLER_STATUS (by ``node``); ``rejected`` saturates."""
+    def encode_status(st: Heartbeat) -> EncodeResult:
+        """Heartbeat -> PLANT_STATUS or CONTROLLER_STATUS (by ``node``); ``rejected`` saturates."""
         fid, did, state_shift, fault_shift, rej_shift, rej_max = status_parts[st.node]
         rej = st.rejected
         c = rej > rej_max
@@ -525,7 +525,7 @@ def encode(frame: Frame) -> EncodeResult:
         return encode_sensor(frame)
     if isinstance(frame, Command):
         return encode_command(frame)
-    if isinstance(frame, Status):
+    if isinstance(frame, Heartbeat):
         return encode_status(frame)
     if isinstance(frame, Truth):
         return encode_truth(frame)
@@ -584,7 +584,7 @@ def _unchecked(cls: type[_T]) -> Callable[..., _T]:
 
 def _make_decoders() -> dict[int, tuple[_Layout, Callable[[int], Frame]]]:
     new_sensor, new_command = _unchecked(Sensor), _unchecked(Command)
-    new_status, new_truth = _unchecked(Status), _unchecked(Truth)
+    new_status, new_truth = _unchecked(Heartbeat), _unchecked(Truth)
     a_phys = _ANGLE.phys_getter()
     smp_shift, smp_mask = _int_getter(_SENSOR.fields["sample"], 16)
 
@@ -609,13 +609,13 @@ def _make_decoders() -> dict[int, tuple[_Layout, Callable[[int], Frame]]]:
     def decode_truth(v: int) -> Truth:
         return new_truth(x1_phys(v), x2_phys(v), (v >> 8) & 0xF)
 
-    def status_decoder(lay: _Layout, node: Node) -> Callable[[int], Status]:
+    def status_decoder(lay: _Layout, node: Node) -> Callable[[int], Heartbeat]:
         st_shift, st_mask = _int_getter(lay.fields["state"], 4)
         fa_shift, fa_mask = _int_getter(lay.fields["fault"], 8)
         rj_shift, rj_mask = _int_getter(lay.fields["rejected"], 16)
         states, faults, name = _STATES, _FAULTS, lay.message.name
 
-        def decode_status(v: int) -> Status:
+        def decode_status(v: int) -> Heartbeat:
             state = states[(v >> st_shift) & st_mask]
             fault = faults[(v >> fa_shift) & fa_mask]
             if state is None:
@@ -693,6 +693,10 @@ def quantise_force(n: float) -> float:
     return _FORCE.to_phys(_FORCE.to_raw(n)[0])
 
 
+# The forces COMMAND can carry [N]; a command beyond them is clamped (quantise_force).
+FORCE_RANGE_N: Final = (_FORCE.to_phys(_FORCE.raw_lo), _FORCE.to_phys(_FORCE.raw_hi))
+
+
 # --------------------------------------------------------------------------------------------
 # Rolling counter check
 
@@ -745,7 +749,7 @@ def _layout_of(frame: Frame) -> _Layout:
         return _SENSOR
     if isinstance(frame, Command):
         return _COMMAND
-    if isinstance(frame, Status):
+    if isinstance(frame, Heartbeat):
         return _STATUS_LAYOUT[frame.node]
     if isinstance(frame, Truth):
         return _TRUTH
@@ -757,7 +761,7 @@ def _signal_values(frame: Frame) -> dict[str, float | int]:
         return {"angle_rad": frame.angle_rad, "sample": frame.sample}
     if isinstance(frame, Command):
         return {"force_n": frame.force_n, "mode": int(frame.mode), "cycle": frame.cycle}
-    if isinstance(frame, Status):
+    if isinstance(frame, Heartbeat):
         return {"state": int(frame.state), "fault": int(frame.fault), "rejected": frame.rejected}
     return {"x1_rad": frame.x1_rad, "x2_rad_s": frame.x2_rad_s}
 
@@ -790,7 +794,7 @@ def decode_with_cantools(arbitration_id: int, data: bytes) -> Frame:
         if lay is _TRUTH:
             return Truth(s["x1_rad"], s["x2_rad_s"], counter)
         node = Node.PLANT if lay is _PLANT_STATUS else Node.CONTROLLER
-        return Status(node, NodeState(s["state"]), Fault(s["fault"]), s["rejected"], counter)
+        return Heartbeat(node, NodeState(s["state"]), Fault(s["fault"]), s["rejected"], counter)
     except ValueError as exc:
         raise ProtocolError(RejectKind.BAD_ENUM, str(exc)) from None
 

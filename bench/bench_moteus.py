@@ -1,0 +1,210 @@
+"""moteus over CAN FD beside the bench profile, measured side by side in one run.
+
+Run: .venv/bin/python bench/bench_moteus.py [--seconds 20] [--rt-seconds 10] [--repeats 2]
+                                            [--where all|inprocess|vcan]
+
+  inprocess  * lockstep Part A (--seconds of plant time) over python-can's virtual bus (CAN FD
+               frames for moteus), the emulator and the controller node in two threads of one
+               process: the wall time of the moteus drive against the bench profile, runs
+               interleaved (goal: at most 2x);
+             * per-cycle protocol work of both sides, median over many cycles: moteus = query
+               (built once by the moteus library), the emulated servo's reply, parsed by the
+               library, the position command built by the library and decoded by the servo;
+               bench = SENSOR and COMMAND encoded and decoded with their E2E checks;
+  vcan       1 kHz real time for --rt-seconds over SocketCAN vcan0 at the CAN FD MTU ('hil
+             emulate' + 'hil control', both profiles, the User-Mode-Linux guest at a real-time
+             priority when the host has no vcan0): overruns (goal: at most 1 %) and wake
+             lateness side by side.
+A goal missed is said so and the script exits 1. The helpers shared with the CiA 402 bench
+(the bench profile's lockstep run, the real-time pair, the goal bookkeeping) are imported
+from bench_cia402.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+import bench_cia402 as shared  # noqa: E402  (the bench profile's runs, _goal, missed, _fmt)
+
+GOALS = {"lockstep_ratio": 2.0, "overrun_fraction": 0.01}
+TIMEOUT_NS = shared.TIMEOUT_NS
+
+
+def _moteus_lockstep_wall(steps: int) -> float:
+    from hil.config import load_scenario, make_controller
+    from hil.drives import controller_drive
+    from hil.drives.moteus.runners import ServoRunParams, run_servo
+    from hil.drives.moteus.servo import ServoParams
+    from hil.nodes import controller as cn
+    from hil.nodes.common import RunMode
+    from hil.signals import StopFlag
+    from hil.transport import BusSpec, open_bus
+    from plant_emulator.emulation import Emulation
+
+    sc = load_scenario("part-a", ["actuator.kind='moteus'"])
+    period_ns = round(sc.period_s * 1e9)
+    x0 = (sc.cases[0].x0[0], sc.cases[0].x0[1])
+    ch = f"bench-moteus-{os.getpid()}-{time.monotonic_ns()}"
+    eb = open_bus(BusSpec("virtual", ch), fd=True, extended=True)
+    cb = open_bus(BusSpec("virtual", ch), fd=True, extended=True)
+    stop = StopFlag()
+    emu = Emulation(sc.plant, sc.sensor, sc.period_s)
+    th = threading.Thread(target=lambda: run_servo(
+        eb, emu, x0, sc.actuator, ServoParams.of(sc.actuator, TIMEOUT_NS),
+        ServoRunParams(period_ns, True, steps=steps), stop=stop))
+    controller = make_controller(sc)
+    drive = controller_drive(sc.actuator, sc.period_s, 100, lockstep=True)
+    t0 = time.perf_counter()
+    th.start()
+    run = cn.run_lockstep(cb, controller, cn.ControllerParams(
+        RunMode.LOCKSTEP, sc.period_s, steps, TIMEOUT_NS), drive=drive)
+    wall = time.perf_counter() - t0
+    stop.set("end")
+    th.join()
+    eb.close()
+    cb.close()
+    if run.exit_code or len(run.u) != steps:
+        raise SystemExit(f"moteus lockstep run failed: {run.reason}")
+    return wall
+
+
+def _per_cycle_us(repeats: int) -> tuple[float, float]:
+    """(moteus, bench) median per-cycle protocol work in us, both sides of the link."""
+    from hil.config import load_scenario
+    from hil.drives import SafetyParams, controller_drive
+    from hil.drives.bench import BenchDrive, BenchEmulator
+    from hil.drives.moteus.servo import MoteusServo, ServoParams
+    from hil.transport import RxFrame
+
+    sc = load_scenario("part-a", ["actuator.kind='moteus'"])
+    drive = controller_drive(sc.actuator, sc.period_s, 100)
+    servo = MoteusServo(ServoParams.of(sc.actuator, TIMEOUT_NS))
+
+    def moteus_cycle(k: int) -> None:
+        (q,) = drive.begin_cycle(k)                           # controller: query
+        out = servo.handle(q[0], q[1], 0, 0)                  # servo: decoded, reply built
+        assert out.reply is not None
+        drive.on_frame(RxFrame(out.reply[0], out.reply[1], 0, 0, True))   # parsed (library)
+        (c,) = drive.setpoint(12.5, k)                        # command built (library)
+        servo.handle(c[0], c[1], 0, 0)                        # servo: decoded, applied
+
+    bench_c, bench_e = BenchDrive(), BenchEmulator(SafetyParams(1_000_000_000))
+
+    def bench_cycle(k: int) -> None:
+        for cob, data in bench_e.measurement_frames(0.1, k):
+            bench_c.on_frame(RxFrame(cob, data, 0, 0))
+        for cob, data in bench_c.setpoint(12.5, k):
+            bench_e.on_frame(cob, data, 0, 0)
+
+    def median_us(fn: Any) -> float:
+        samples, k = [], 0
+        for _ in range(15):
+            t0 = time.perf_counter_ns()
+            for _ in range(repeats):
+                fn(k)
+                k += 1
+            samples.append((time.perf_counter_ns() - t0) / repeats / 1e3)
+        return statistics.median(samples)
+
+    moteus_cycle(0)
+    res = [(median_us(moteus_cycle), median_us(bench_cycle)) for _ in range(3)]   # interleaved
+    return statistics.median(r[0] for r in res), statistics.median(r[1] for r in res)
+
+
+def bench_inprocess(seconds: float, repeats: int) -> None:
+    print("== in process, python-can virtual bus (two threads; GIL switch interval 0.1 ms) ==",
+          flush=True)
+    sys.setswitchinterval(1e-4)
+    steps = int(round(seconds * 1000))
+    walls: dict[str, list[float]] = {"bench": [], "moteus": []}
+    for _ in range(repeats):   # interleaved, so both see the same load
+        walls["bench"].append(shared._lockstep_wall("bench", steps))
+        print(f"  lockstep {seconds:g} s Part A, bench: {walls['bench'][-1]:.2f} s wall", flush=True)
+        walls["moteus"].append(_moteus_lockstep_wall(steps))
+        print(f"  lockstep {seconds:g} s Part A, moteus: {walls['moteus'][-1]:.2f} s wall", flush=True)
+    b, m = statistics.median(walls["bench"]), statistics.median(walls["moteus"])
+    print(f"lockstep {steps} cycles: bench {b:.2f} s, moteus {m:.2f} s (medians of {repeats})")
+    shared._goal("lockstep_ratio", m / b, GOALS["lockstep_ratio"], "moteus / bench lockstep wall time")
+    mot, bench = _per_cycle_us(500)
+    print(f"per-cycle protocol work (both sides): moteus {mot:.1f} us, bench {bench:.1f} us, "
+          f"ratio {mot / bench:.2f}")
+
+
+def bench_realtime(seconds: float) -> None:
+    from hil.bench import run_pair
+
+    where = "SocketCAN vcan0" + (" in the UML guest" if os.environ.get("HIL_GUEST") == "uml" else "")
+    print(f"== 1 kHz real time, {seconds:g} s, {where}: 'hil emulate' + 'hil control' ==", flush=True)
+    steps = int(seconds * 1000)
+    prio = 50 if os.geteuid() == 0 else None
+    ctl_args = ["--sensor-timeout-ms", "1000", "--peer-timeout-ms", "1000"]
+    with tempfile.TemporaryDirectory() as d:
+        for kind in ("bench", "moteus"):
+            emu_args = ["--watchdog-ms", "100"] + ([] if kind == "moteus" else ["--peer-timeout-ms", "1000"])
+            pair = run_pair(["part-a", "--actuator", kind], 0, "realtime", "socketcan:vcan0",
+                            Path(d) / kind, steps=steps, rt_priority=prio, emulator_args=emu_args,
+                            controller_args=ctl_args, timeout_s=seconds * 5 + 120)
+            c = pair.controller
+            slots = c.get("cycles", 0) + (c.get("skipped_slots") or 0)
+            over = (c.get("overruns") or 0) / max(slots, 1)
+            print(f"  {kind:6s}: {c.get('reason')}; cycles {c.get('cycles')}, overruns "
+                  f"{c.get('overruns')} (skipped {c.get('skipped_slots')}), stale "
+                  f"{c.get('stale_sensor_cycles')}; wake lateness {shared._fmt(c.get('lateness_us'))}; "
+                  f"sensor -> command {shared._fmt(c.get('sensor_to_command_us'))}; compute "
+                  f"{shared._fmt(c.get('compute_us'))}", flush=True)
+            if c.get("exit_code") != 0:
+                shared.missed.append(f"{kind} realtime: the run did not complete ({c.get('reason')})")
+            if kind == "moteus":
+                shared._goal("overrun_fraction", over, GOALS["overrun_fraction"],
+                             "moteus overrun fraction (vcan)")
+
+
+def _in_vcan(seconds: float) -> None:
+    from hil.transport import vcan_present
+    if vcan_present():
+        bench_realtime(seconds)
+        return
+    from hil.guest import priority_prefix
+    print("== vcan0 not on this kernel: re-running in the User-Mode-Linux guest ==", flush=True)
+    script = ROOT / "hil" / "guest" / "vcan-guest"
+    rc = subprocess.run([*priority_prefix(), "bash", str(script), "--", sys.executable, __file__,
+                         "--where", "vcan", "--rt-seconds", str(seconds), "--report-missed"],
+                        cwd=ROOT).returncode
+    if rc:
+        shared.missed.append(f"vcan part exited {rc}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=20.0, help="lockstep run length (plant s)")
+    ap.add_argument("--rt-seconds", type=float, default=10.0, help="real-time run length")
+    ap.add_argument("--repeats", type=int, default=2, help="lockstep runs per profile")
+    ap.add_argument("--where", choices=("all", "inprocess", "vcan"), default="all")
+    ap.add_argument("--report-missed", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.where in ("all", "inprocess"):
+        bench_inprocess(args.seconds, args.repeats)
+    if args.where in ("all", "vcan"):
+        _in_vcan(args.rt_seconds)
+    if shared.missed:
+        print("goals missed: " + "; ".join(shared.missed))
+        return 1
+    if not args.report_missed:
+        print("all goals met")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
