@@ -26,6 +26,7 @@ import pytest
 from hil.config import load_scenario, make_controller
 from hil.lockstep import run_case
 from hil.drives.bench import FOREIGN_SENDER, TxSeq
+from hil.guest import realtime_period_s
 from hil.protocol import (
     COMMAND_ID,
     PLANT_STATUS_ID,
@@ -42,8 +43,11 @@ from hil.transport import BusSpec, CanTransport, RxFrame, open_bus
 
 pytestmark = [pytest.mark.vcan, pytest.mark.slow]   # two processes over vcan in the guest; whole Part A runs
 
-MS = 1_000_000
 SC = load_scenario("part-a")
+# the real-time pairs run at the period they hold here: the scenario's 1 ms on a host with
+# vcan, 5 ms inside the UML guest (hil.guest.GUEST_REALTIME_PERIOD_S)
+PERIOD_S = realtime_period_s(SC.period_s)
+PERIOD_MS = PERIOD_S * 1e3
 
 
 def bits(a: Any) -> np.ndarray:
@@ -104,12 +108,17 @@ STALL_TOLERANT_CONTROLLER = ["--sensor-timeout-ms", "2000", "--peer-timeout-ms",
                              "--on-actuator-fault", "wait"]
 
 
+def period_args(period_s: float = PERIOD_S) -> list[str]:
+    return [] if period_s == SC.period_s else ["--set", f"period_s={period_s!r}"]
+
+
 def realtime_pair(spawn: Any, tmp: Path, *, steps_c: int, emulator: list[str] = (),
-                  controller: list[str] = ()) -> tuple[Any, Any]:
-    emu = spawn("emulate", "part-a", "--mode", "realtime", "--steps", "0",
+                  controller: list[str] = (), period_s: float = PERIOD_S) -> tuple[Any, Any]:
+    emu = spawn("emulate", "part-a", *period_args(period_s), "--mode", "realtime", "--steps", "0",
                 "--report", str(tmp / "e.json"), *emulator, name="emulator")
-    ctl = spawn("control", "part-a", "--no-log", "--mode", "realtime", "--steps", str(steps_c),
-                "--report", str(tmp / "c.json"), *controller, name="controller")
+    ctl = spawn("control", "part-a", *period_args(period_s), "--no-log", "--mode", "realtime",
+                "--steps", str(steps_c), "--report", str(tmp / "c.json"), *controller,
+                name="controller")
     return emu, ctl
 
 
@@ -158,11 +167,13 @@ def test_lockstep_over_vcan_is_bit_identical_to_the_simulation(vcan0: str, spawn
 # ------------------------------------------------------------------------------- real time
 
 def test_realtime_10000_cycles_lose_no_frame(vcan0: str, spawn: Any, tmp_path: Path) -> None:
-    # a stall of the machine longer than the watchdog trips it (a safe reaction, reported
+    # at the scenario's 1 kHz even in the guest: the heaviest load on the bus, and where the
+    # guest cannot hold that rate it overruns, which loses no frame either.
+    # A stall of the machine longer than the watchdog trips it (a safe reaction, reported
     # below): the controller then holds (--on-actuator-fault wait) and keeps answering, so
     # every frame can still be counted; the heartbeat supervision gets the same 2 s
     emu, ctl = realtime_pair(
-        spawn, tmp_path, steps_c=10000,
+        spawn, tmp_path, steps_c=10000, period_s=SC.period_s,
         emulator=["--watchdog-ms", "100", "--rt-priority", "60", "--peer-timeout-ms", "2000"],
         controller=["--sensor-timeout-ms", "2000", "--rt-priority", "50", "--peer-timeout-ms", "2000",
                     "--on-actuator-fault", "wait"])
@@ -203,7 +214,6 @@ def test_realtime_10000_cycles_lose_no_frame(vcan0: str, spawn: Any, tmp_path: P
 # own ticks in this run (a tick that woke X ms late cannot react before then), plus two periods
 # for the tick's own work and the frame's way to the monitor.
 BOUND_MS = 50
-PERIOD_MS = SC.period_s * 1e3
 
 
 def _is_status(f: RxFrame, fault: Fault) -> bool:
@@ -306,7 +316,7 @@ def test_controller_safe_stop_when_sensor_frames_stop(vcan0: str, spawn: Any,
     # a SENSOR that arrived after the controller drained its socket in the deciding cycle
     # cannot have been seen: take the last one at least one period before the decision
     last_sensor = max(f.stamp_ns for f in seen
-                      if f.arbitration_id == SENSOR_ID and f.stamp_ns <= stop.stamp_ns - MS)
+                      if f.arbitration_id == SENSOR_ID and f.stamp_ns <= stop.stamp_ns - PERIOD_MS * 1e6)
     # the controller's last ordinary COMMAND: the slot after it decided. Its report's lateness
     # covers the slots it recorded, not the deciding one (the loop ends there), so that slot's
     # own delay is read from the bus: the gap from the last ordinary COMMAND to the SAFE_STOP.
@@ -390,9 +400,9 @@ def test_second_controller_on_the_bus_is_detected(vcan0: str, spawn: Any, tmp_pa
     other's COMMAND or CONTROLLER_STATUS stops with that reason; the other then stops too
     (it sees the second sender as well, or the plant that the first one's SAFE_STOP latched):
     both exit 1, none runs on."""
-    emu = spawn("emulate", "part-a", "--mode", "realtime", "--steps", "0", "--watchdog-ms", "100",
-                "--report", str(tmp_path / "e.json"), name="emulator")
-    ctls = [spawn("control", "part-a", "--no-log", "--mode", "realtime", "--steps", "100000",
+    emu = spawn("emulate", "part-a", *period_args(), "--mode", "realtime", "--steps", "0",
+                "--watchdog-ms", "100", "--report", str(tmp_path / "e.json"), name="emulator")
+    ctls = [spawn("control", "part-a", *period_args(), "--no-log", "--mode", "realtime", "--steps", "100000",
                   "--report", str(tmp_path / f"c{i}.json"), name=f"controller{i}") for i in range(2)]
     rcs = [c.wait(60) for c in ctls]
     emu.signal(signal.SIGTERM)

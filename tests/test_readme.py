@@ -14,7 +14,6 @@ import signal
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import pytest
@@ -211,29 +210,26 @@ def test_readme_export_of_a_can_log_runs_as_shown(vcan0, tmp_path):
 @pytest.mark.slow
 @pytest.mark.vcan
 def test_readme_demo_runs_as_shown(vcan0, tmp_path):
-    """``hil demo`` as shown: both lockstep rows bit-identical to the simulation, both real-time
-    rows run. One known defect is let through, and only in the User-Mode-Linux guest: one of
-    the two 1 kHz real-time rows diverging (the demo then exits 1 and says DIVERGED). Measured
-    there in 2026-12: 3 of 5 demos had a diverged real-time row (none on the host; the cause
-    is open, see the README). The test still fails on anything else, and on both rows."""
-    if os.environ.get("HIL_GUEST") != "uml":
-        r = sh("hil demo", tmp_path)
-        assert "socketcan:vcan0" in r.stdout and "bit-identical" in r.stdout
-        return
+    """``hil demo`` as shown exits 0: both lockstep rows bit-identical to the simulation, both
+    real-time rows run and none diverged. Inside the User-Mode-Linux guest the real-time rows
+    run at the guest's period (5 ms, hil.guest.GUEST_REALTIME_PERIOD_S) and say so."""
+    from hil.config import load_scenario
+    from hil.guest import realtime_period_s
+
     r = run_sh("hil demo", tmp_path)
     rows = [ln for ln in r.stdout.splitlines() if ln.lstrip().startswith("over CAN, ")
             and "emulator + controller" not in ln]
     lockstep = [ln for ln in rows if "over CAN, lockstep" in ln]
     realtime = [ln for ln in rows if "over CAN, realtime" in ln]
-    diverged = [ln for ln in realtime if "FAILED, DIVERGED" in ln]
     why = failed("hil demo", r)
-    assert "socketcan:vcan0" in r.stdout, why
+    assert r.returncode == 0 and "socketcan:vcan0" in r.stdout, why
     assert len(lockstep) == 2 and all("bit-identical to the simulation: 20000/20000" in ln
                                       for ln in lockstep), why
-    assert len(realtime) == 2 and len(diverged) <= 1, why
-    if r.returncode != 0:
-        assert diverged and "FAILED" not in "".join(ln for ln in rows if ln not in diverged), why
-        warnings.warn(f"hil demo in the guest: a real-time row diverged (known defect): {diverged[0].strip()}")
+    assert len(realtime) == 2 and not any("FAILED" in ln for ln in rows), why
+    scenario_period_s = load_scenario("part-a").period_s     # what `hil demo` runs
+    if realtime_period_s(scenario_period_s) != scenario_period_s:
+        period_ms = realtime_period_s(scenario_period_s) * 1e3
+        assert all(f"realtime, {period_ms:g} ms" in ln for ln in realtime), why
 
 
 def _max_us(label: str, text: str) -> float:

@@ -329,16 +329,22 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
                                             f"{min(prio + 10, 99)})" if prio is not None
                                             else "without SCHED_FIFO (not permitted or off)")
              + "; watchdog and sensor timeout 100 ms")
-    # In the one-vCPU UML guest the PLANT_TRUTH frame (logging only, it changes no command)
-    # is the pair's dearest per-cycle cost: measured there at 1 kHz, case 1 overran 4352 and
-    # 6516 of about 20000 slots with it (the second run diverged) and 856 and 1768 without.
-    rt_emulator = REALTIME_EMULATOR
-    if "realtime" in modes and os.environ.get("HIL_GUEST") == "uml":
-        rt_emulator = (*REALTIME_EMULATOR, "--no-truth")
-        info("hil demo: in the User-Mode-Linux guest the real-time runs send no PLANT_TRUTH "
-             "frames (one vCPU: at 1 kHz they cost the loop its rate); their logs hold no "
-             "plant truth, the lockstep runs' logs do")
+    # Inside the UML guest a real-time pair holds 5 ms, not 1 ms (hil.guest.GUEST_REALTIME_PERIOD_S):
+    # the real-time runs use that period there, the lockstep runs the scenario's.
+    rt_scenario, rt_argv = scenario, _scenario_argv(args)
+    if "realtime" in modes:
+        from hil.commands import scenario_overrides
+        from hil.config import load_scenario
+        from hil.guest import realtime_period_s
 
+        period = realtime_period_s(scenario.period_s)
+        if period != scenario.period_s:
+            rt_argv = [*rt_argv, "--set", f"period_s={period!r}"]
+            rt_scenario = load_scenario(args.scenario, [*scenario_overrides(args), f"period_s={period!r}"])
+            info(f"hil demo: in the User-Mode-Linux guest the real-time runs use period "
+                 f"{period * 1e3:g} ms ({rt_scenario.steps} samples per case): every guest system "
+                 "call is a round trip on the host, and a 1 kHz pair overruns its slots there; "
+                 "1 kHz needs a kernel with SocketCAN (README, 'Under load')")
     sims = []
     for case in scenario.cases:
         t0 = time.perf_counter()
@@ -360,9 +366,10 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
                 rt = mode == "realtime"
                 log_args, log = _controller_log_args(args, scenario, mode, i, stamp, target)
                 status = None if args.json or args.quiet else _Status()
-                pair = run_pair(_scenario_argv(args), i, mode, bus, tmp,
+                sc = rt_scenario if rt else scenario
+                pair = run_pair(rt_argv if rt else _scenario_argv(args), i, mode, bus, tmp,
                                 rt_priority=prio if rt else None,
-                                emulator_args=rt_emulator if rt else (),
+                                emulator_args=REALTIME_EMULATOR if rt else (),
                                 controller_args=(*(REALTIME_CONTROLLER if rt else ()), *log_args),
                                 on_progress=status)
                 if status is not None:
@@ -387,9 +394,10 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
                         info(f"    | {line}")
                     results.append(entry)
                     continue
-                m = _metrics_of(scenario, pair.emulator_trace)
+                m = _metrics_of(sc, pair.emulator_trace)
                 entry["metrics"] = m
-                fell = _fell(scenario, pair.emulator_trace)
+                entry["period_s"] = sc.period_s
+                fell = _fell(sc, pair.emulator_trace)
                 if fell is not None:        # a diverged run is a failure, not a footnote
                     entry["ok"] = False
                     entry["diverged"] = fell
@@ -441,6 +449,8 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
             if r["case"] != case.name:
                 continue
             label = f"over CAN, {r['mode']}"
+            if r.get("period_s", scenario.period_s) != scenario.period_s:
+                label += f", {r['period_s'] * 1e3:g} ms"
             if "metrics" not in r:
                 why = (r.get("controller") or {}).get("reason") or \
                     f"exit status {r.get('controller_rc')}/{r.get('emulator_rc')}"

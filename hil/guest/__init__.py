@@ -12,9 +12,35 @@ import subprocess
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-__all__ = ["script_path", "vcan_available", "run_in_guest", "priority_prefix", "GUEST_NICE"]
+__all__ = ["script_path", "vcan_available", "run_in_guest", "priority_prefix", "GUEST_NICE",
+           "in_guest", "realtime_period_s", "GUEST_REALTIME_PERIOD_S"]
 
 GUEST_NICE = -20   # host niceness of the guest (root): ordinary load gets about 1 % of its CPU
+
+# The period of real-time emulator + controller pairs in the guest. Every guest system call is
+# a ptrace round trip on the host (15 us measured here, 0.27 us on the host; the CI machine
+# ran the guest 2.6x slower still), and the pair shares one vCPU. Measured on the 2-core VM
+# with bench/guest_rate.sh (5 s of Part A case 0), slots overrun / cycles run:
+#   1 ms: 1-15 of 5000 idle, but 694 of 3972 in another run; 293 of 4265 with stress-ng on
+#         both CPUs; on the CI machine every cycle overran and the runs diverged (a skipped
+#         slot is a period the observer does not integrate);
+#   2 ms: 0-10 of 2500 idle, 99-109 of 2360 loaded;  5 ms: 0 of 1000 idle, 3-9 loaded.
+# Not longer than 2 ms: the loop's tolerance of command delay shrinks with the period
+# (bench/bench_delay_margin.py: Part A case 0 holds a constant command delay of 4.75 ms at a
+# 1 ms period, 3.75 ms at 2 ms, 2.75 at 3, 1.75 at 4, 0.5 at 5, where the pair's half-period
+# phase alone is 2.5 ms: measured, both 5 ms demo rows diverged).
+GUEST_REALTIME_PERIOD_S = 0.002
+
+
+def in_guest() -> bool:
+    """This process runs inside the project's guest (vcan-guest sets HIL_GUEST=uml)."""
+    return os.environ.get("HIL_GUEST") == "uml"
+
+
+def realtime_period_s(period_s: float) -> float:
+    """The period for a real-time pair here: ``period_s``, raised to GUEST_REALTIME_PERIOD_S
+    inside the guest (a faster pair overruns its slots there)."""
+    return max(period_s, GUEST_REALTIME_PERIOD_S) if in_guest() else period_s
 
 
 def script_path() -> Path:
