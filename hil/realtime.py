@@ -8,6 +8,10 @@ When the cycle ends after the following slot has begun, that cycle overran: the 
 start has passed are skipped (the loop goes to the next slot still in the future), the
 overrun is counted and so is every skipped slot. A slot is never run twice, never run early,
 and the schedule never drifts (deadlines are absolute, not "now + period").
+
+A loop that overruns all the time no longer runs the controller it was designed as: each
+skipped slot is a period its discrete-time laws never integrate. ``SkipLimit`` says when the
+slots skipped over the last second pass a fraction of them (the controller stops there).
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import ctypes.util
 import gc
 import os
 import functools
+from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -68,6 +73,44 @@ class FixedRateSchedule:
         self.overruns += 1
         self.slot = first_future
         return True
+
+
+SKIP_WINDOW_S = 1.0         # ... over the last second
+SKIP_MIN_SLOTS = 50         # judged once this many slots have passed (a lone first overrun is not a rate)
+
+
+class SkipLimit:
+    """More than ``fraction`` of the slots of the last ``window`` skipped by overruns.
+
+    ``ran(slot)`` once per cycle that ran, in slot order: (slots skipped, slots) of the window
+    ending at ``slot`` when that is over the limit, else None. Before a full window has
+    passed the window is the slots since the first cycle (once SKIP_MIN_SLOTS have passed), so
+    a loop that cannot hold its rate from the start is stopped within its first 50 slots."""
+
+    __slots__ = ("fraction", "window", "_ran", "_first")
+
+    def __init__(self, fraction: float, window_slots: int) -> None:
+        if not 0 < fraction <= 1:
+            raise ConfigError(f"--skip-limit must be in (0, 1], got {fraction!r}")
+        if window_slots < 1:
+            raise ConfigError(f"the skip window must hold at least 1 slot, got {window_slots}")
+        self.fraction = float(fraction)
+        self.window = int(window_slots)
+        self._ran: deque[int] = deque()
+        self._first: int | None = None
+
+    def ran(self, slot: int) -> tuple[int, int] | None:
+        if self._first is None:
+            self._first = slot
+        q = self._ran
+        q.append(slot)
+        while q[0] <= slot - self.window:
+            q.popleft()
+        span = min(self.window, slot - self._first + 1)
+        if span < SKIP_MIN_SLOTS:
+            return None
+        skipped = span - len(q)
+        return (skipped, span) if skipped > self.fraction * span else None
 
 
 # ------------------------------------------------------------------------------- OS settings

@@ -159,13 +159,12 @@ class FakeTransport:
 
 # ------------------------------------------------------------------------------- real time
 
-def test_realtime_controller_on_a_simulated_clock_equals_lockstep() -> None:
-    """The definition of done of the architecture: the same commands under real time with a
-    simulated clock as in the in-process lockstep simulation."""
-    n = 1500
+def answering_plant(clock: SimulatedClock, stall_ns: Any = None) -> tuple[FakeTransport, list[float]]:
+    """A plant on the simulated clock that answers each RUN command: it applies the force,
+    advances one period and puts the next sample on the bus half a period later. stall_ns(k):
+    how long the controller's cycle k takes past its send (the clock advances by that much:
+    a slow machine). -> (transport, forces applied)."""
     case = SC.cases[0]
-    ref = run_case(SC, case, make_controller(SC), steps=n)
-    clock = SimulatedClock(0)
     emu = Emulation(SC.plant, SC.sensor, SC.period_s)
     state = {"ps": emu.initial(case.x0), "k": 0}
     seq = TxSeq()
@@ -191,9 +190,21 @@ def test_realtime_controller_on_a_simulated_clock_equals_lockstep() -> None:
         state["k"] += 1
         # the next sample is on the bus half a period later (before the next slot)
         publish(clock.now_ns() + MS // 2)
+        if stall_ns is not None:
+            clock.advance(stall_ns(state["k"] - 1))
 
     fake = FakeTransport(clock, on_send)
     publish(MS)          # after the start: what is buffered before the loop is flushed
+    return fake, applied
+
+
+def test_realtime_controller_on_a_simulated_clock_equals_lockstep() -> None:
+    """The definition of done of the architecture: the same commands under real time with a
+    simulated clock as in the in-process lockstep simulation."""
+    n = 1500
+    ref = run_case(SC, SC.cases[0], make_controller(SC), steps=n)
+    clock = SimulatedClock(0)
+    fake, applied = answering_plant(clock)
     c = cn.run_realtime(fake, make_controller(SC),
                         cn.ControllerParams(RunMode.REALTIME, SC.period_s, n, 5 * MS), clock=clock)
     # stale by its bus stamp: only slot 0's sample (this fake plant publishes sample k + 1 only
@@ -208,6 +219,64 @@ def test_realtime_controller_on_a_simulated_clock_equals_lockstep() -> None:
     assert isinstance(last, Heartbeat)
     modes = [decode(f, d).mode for _, f, d in fake.sent if f == COMMAND_ID]  # type: ignore[union-attr]
     assert modes[-1] is Mode.SAFE_STOP and modes.count(Mode.RUN) == n
+
+
+def test_realtime_controller_stops_with_overrun_when_it_cannot_hold_its_period() -> None:
+    """From cycle 200 on every cycle takes 1.2 periods: each skips the next slot (half the
+    slots skipped). With --skip-limit 0.2 the loop stops with OVERRUN once more than 20 % of
+    the last second's slots (here: of the slots since the start) were skipped, not later."""
+    clock = SimulatedClock(0)
+    fake, _ = answering_plant(clock, lambda k: 0 if k < 200 else MS + MS // 5)
+    c = cn.run_realtime(fake, make_controller(SC),
+                        cn.ControllerParams(RunMode.REALTIME, SC.period_s, 5000, 5 * MS,
+                                            skip_limit=0.2), clock=clock)
+    assert c.exit_code == 1 and c.node is not None and c.node.fault is Fault.OVERRUN
+    assert "cannot hold its period" in c.reason and "--skip-limit 0.2" in c.reason
+    # 200 clean cycles, then one skip per cycle: after m of those the loop is at slot 200 + 2m,
+    # m skipped of 201 + 2m slots; over 20 % first at m = 68
+    assert c.skipped == 68 and c.overruns == 68
+    modes = [decode(f, d).mode for _, f, d in fake.sent if f == COMMAND_ID]  # type: ignore[union-attr]
+    assert modes[-1] is Mode.SAFE_STOP
+
+
+def test_realtime_controller_rides_out_overruns_under_its_skip_limit() -> None:
+    """One slot in ten skipped (every tenth cycle takes 1.5 periods): under the 0.2 limit the
+    run completes, every skip counted; without a limit a loop skipping half its slots runs on."""
+    for stall, limit, skipped in ((lambda k: 3 * MS // 2 if k % 10 == 9 else 0, 0.2, None),
+                                  (lambda k: MS + MS // 5, None, None)):
+        clock = SimulatedClock(0)
+        fake, _ = answering_plant(clock, stall)
+        c = cn.run_realtime(fake, make_controller(SC),
+                            cn.ControllerParams(RunMode.REALTIME, SC.period_s, 3000, 5 * MS,
+                                                skip_limit=limit), clock=clock)
+        assert c.reason == "completed 3000 slots" and c.exit_code == 0, c.reason
+        assert c.skipped > 0 and len(c.cycle) + c.skipped == 3000
+
+
+def test_skip_limit_counts_the_slots_of_its_window() -> None:
+    from hil.errors import ConfigError
+    from hil.realtime import SKIP_MIN_SLOTS, SkipLimit
+
+    lim = SkipLimit(0.25, 100)
+    ran = [s for s in range(1000) if s % 4 != 3]      # exactly 1 in 4 skipped: never over 25 %
+    assert all(lim.ran(s) is None for s in ran)
+    lim = SkipLimit(0.25, 100)
+    assert all(lim.ran(s) is None for s in range(500))
+    # slots 500-525 skipped: over 25 % of the 100-slot window until the window (s - 100, s]
+    # holds at most 25 of them, from slot 600 on
+    assert lim.ran(526) == (26, 100)
+    after = {s: lim.ran(s) for s in range(527, 700)}
+    assert after[527] == (26, 100) and after[599] == (26, 100)
+    assert all(v is None for s, v in after.items() if s >= 600)
+    # before SKIP_MIN_SLOTS have passed nothing is judged, then the span is the slots so far
+    lim = SkipLimit(0.2, 1000)
+    assert lim.ran(0) is None and lim.ran(SKIP_MIN_SLOTS - 2) is None
+    assert lim.ran(SKIP_MIN_SLOTS) == (SKIP_MIN_SLOTS - 2, SKIP_MIN_SLOTS + 1)
+    for bad in (0.0, -0.1, 1.5, float("nan")):
+        with pytest.raises(ConfigError, match="--skip-limit must be in"):
+            SkipLimit(bad, 10)
+    with pytest.raises(ConfigError, match="--skip-limit"):
+        cn.ControllerParams(RunMode.REALTIME, SC.period_s, 10, 5 * MS, skip_limit=2.0)
 
 
 def test_realtime_controller_sends_safe_stop_when_sensors_stop() -> None:

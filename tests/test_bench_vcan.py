@@ -168,7 +168,7 @@ def test_lockstep_over_vcan_is_bit_identical_to_the_simulation(vcan0: str, spawn
 
 def test_realtime_10000_cycles_lose_no_frame(vcan0: str, spawn: Any, tmp_path: Path) -> None:
     # at the scenario's 1 kHz even in the guest: the heaviest load on the bus, and where the
-    # guest cannot hold that rate it overruns, which loses no frame either.
+    # guest cannot hold that rate it overruns (no --skip-limit), which loses no frame either.
     # A stall of the machine longer than the watchdog trips it (a safe reaction, reported
     # below): the controller then holds (--on-actuator-fault wait) and keeps answering, so
     # every frame can still be counted; the heartbeat supervision gets the same 2 s
@@ -176,7 +176,7 @@ def test_realtime_10000_cycles_lose_no_frame(vcan0: str, spawn: Any, tmp_path: P
         spawn, tmp_path, steps_c=10000, period_s=SC.period_s,
         emulator=["--watchdog-ms", "100", "--rt-priority", "60", "--peer-timeout-ms", "2000"],
         controller=["--sensor-timeout-ms", "2000", "--rt-priority", "50", "--peer-timeout-ms", "2000",
-                    "--on-actuator-fault", "wait"])
+                    "--on-actuator-fault", "wait", "--skip-limit", "0"])
     assert ctl.wait(120) == 0, ctl.output()
     time.sleep(0.2)
     emu.signal(signal.SIGTERM)

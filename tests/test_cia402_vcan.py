@@ -94,6 +94,7 @@ def _fault_after_kill(spawn: Any, tmp: Path) -> tuple[float | None, Any]:
     ctl = spawn("control", "part-a", *CIA, "--no-log", "--mode", "realtime", "--steps", "100000",
                 "--heartbeat-consumer-ms", str(BOUND_MS), "--sensor-timeout-ms", "1000",
                 "--peer-timeout-ms", "1000", "--rt-priority", "50",
+                "--skip-limit", "0",   # the drive's consumer is the point, not the 1 kHz rate
                 "--report", str(tmp / "c.json"), name="controller")
     mon = monitor()
     seen: list[RxFrame] = []

@@ -315,7 +315,7 @@ def test_bad_mode(mode: int) -> None:
     assert exc.value.kind is RejectKind.BAD_ENUM
 
 
-@pytest.mark.parametrize(("state", "fault"), [(5, 0), (15, 0), (0, 10), (2, 255)])
+@pytest.mark.parametrize(("state", "fault"), [(5, 0), (15, 0), (0, 11), (2, 255)])
 def test_bad_state_or_fault(state: int, fault: int) -> None:
     for fid in (PLANT_STATUS_ID, CONTROLLER_STATUS_ID):
         payload = bytes([0, 3 | (state << 4), fault, 0, 0, 0, 0, 0])

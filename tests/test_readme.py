@@ -244,9 +244,9 @@ def test_readme_bench_pair_runs_as_shown(vcan0, tmp_path):
     """The emulator in the background, the controller in front, as the README shows them: the
     controller starts on the running stream (it is streaming a second before), completes its
     run (20 s at 1 kHz), then the emulator is stopped as a user would. On a loaded machine a
-    stall longer than the 5 ms timeouts legitimately ends the run in the safe state: that is
-    accepted only when the stall is measured by the runs themselves and both sides stopped
-    safely (the README says so beside the commands)."""
+    stall longer than the 5 ms timeouts, or a loop that cannot hold 1 kHz (OVERRUN), legitimately
+    ends the run in the safe state: that is accepted only when the runs themselves measured
+    it and both sides stopped safely (the README says so beside the commands)."""
     env = user_env()
     emu = subprocess.Popen("exec hil emulate part-a --mode realtime --bus socketcan:vcan0", shell=True,
                            cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -265,7 +265,13 @@ def test_readme_bench_pair_runs_as_shown(vcan0, tmp_path):
     if r.returncode == 0:
         assert "completed 20000 slots" in ctl
         return
-    # stopped early: only for a stall the runs measured, and in the safe state on both sides
+    # stopped early: a controller that could not hold 1 kHz (its skipped slots, counted by
+    # the run itself), or a stall the runs measured; in the safe state on both sides
+    if "fault OVERRUN" in ctl:
+        assert r.returncode == 1 and "cannot hold its period" in ctl, ctl
+        assert "final state SAFE_STOP" in out, out
+        print("stopped safely: the controller could not hold 1 kHz here (OVERRUN)")
+        return
     stall_us = max(_max_us("tick lateness", out), _max_us("wake lateness", ctl))
     assert r.returncode == 1 and stall_us > 5000, f"$ {cmd}\nexit {r.returncode}\n{ctl[-3000:]}"
     assert "final state SAFE_STOP fault SENSOR_TIMEOUT" in ctl or "fault WATCHDOG_TIMEOUT" in ctl, ctl

@@ -15,7 +15,9 @@ Modes:
             skips to the next future slot; every overrun and skipped slot is counted. Per
             cycle it records the scheduled, wake, sensor-receive and command-send times and
             the compute time (hil.cycle.CycleTiming). The garbage collector is frozen after
-            setup and disabled in the loop.
+            setup and disabled in the loop. A loop that cannot hold its period stops: more
+            than --skip-limit (default 0.2) of the slots of the last second skipped -> fault
+            OVERRUN (a skipped slot is a period the controller's laws never integrate).
 
 Sensor timeout: no valid SENSOR for --sensor-timeout-ms (default 5 periods capped at 100 ms;
 1 s in lockstep) -> SAFE_STOP commands are sent and the run ends (exit 1). The same for the
@@ -78,6 +80,11 @@ from hil.commands._bench import (
 HELP = "run the controller process against a plant over CAN (lockstep or fixed-rate real time)"
 
 
+# --skip-limit (hil.realtime.SkipLimit): offline, Part A held 30 % of its slots skipped at random
+# at a 2 ms period and 40 % at 1 ms, and diverged at 40 % and 50 %
+DEFAULT_SKIP_LIMIT = 0.2
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_scenario_arguments(p)
     add_mode_argument(p)
@@ -107,6 +114,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "adaptation, send the safe set-point and end the run (exit 1) with the "
                         "reason; wait = freeze and send the safe set-point until SIGUSR1 asks for "
                         "an explicit re-arm, then control again (default: %(default)s)")
+    p.add_argument("--skip-limit", type=float, default=DEFAULT_SKIP_LIMIT, metavar="F",
+                   help="real time: more than this fraction of the slots of the last second "
+                        "skipped by overruns -> SAFE_STOP, fault OVERRUN, exit 1 (judged from "
+                        "the 50th slot on; 0 = off; default: %(default)s)")
     add_supervision_arguments(p, "plant")
     add_output_arguments(p)
     p.add_argument("--quiet", action="store_true", help="no progress line (cycles done, lateness so far) on stderr")
@@ -136,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
         timeout_ns(args.sensor_timeout_ms, period_ns, mode, "--sensor-timeout-ms"),
         start_timeout_ns=positive_ms(args.start_timeout_s * 1e3, "--start-timeout-s"),
         phase=args.phase, supervision=supervision(args, mode, PLANT_STATUS_PERIOD_NS),
-        on_actuator_fault=cn.OnActuatorFault(args.on_actuator_fault))
+        on_actuator_fault=cn.OnActuatorFault(args.on_actuator_fault),
+        skip_limit=args.skip_limit or None)
     drive = controller_drive(scenario.actuator, scenario.period_s, params.max_gap_samples,
                              sensor=scenario.sensor, lockstep=mode is RunMode.LOCKSTEP,
                              heartbeat_timeout_ms=args.heartbeat_consumer_ms, rearm=args.rearm)

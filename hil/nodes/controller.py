@@ -23,7 +23,8 @@ The control math stays in ``controller``: the one per-cycle path is hil.cycle.Co
   commands are bit-identical to the in-process simulation. A re-sent SENSOR for the sample
   already answered gets the same command again (new counter).
 * ``run_realtime``: a fixed-rate loop on absolute monotonic deadlines
-  (hil.realtime.FixedRateSchedule; overrun policy: skip to the next slot, counted). It first
+  (hil.realtime.FixedRateSchedule; overrun policy: skip to the next slot, counted; past
+  ``skip_limit`` of the last second's slots skipped it stops, fault OVERRUN). It first
   drops what the socket buffered before it was ready (``flushed``), then locks its phase to
   the fresh sensor stream: from the first 50 SENSOR frames (or those of the first 60
   periods), the earliest arrival relative to the sample grid, plus phase * period, so the
@@ -79,7 +80,7 @@ from hil.nodes.common import (
 )
 from hil.protocol import Fault, NodeState
 from hil.signals import StopFlag
-from hil.realtime import FixedRateSchedule, format_stats, quiet, stats_us
+from hil.realtime import SKIP_WINDOW_S, FixedRateSchedule, SkipLimit, format_stats, quiet, stats_us
 from hil.transport import FrameTransport, RxFrame
 
 PHASE_LOCK_SAMPLES = 50     # real time: SENSOR frames that fix the loop's phase, or as many
@@ -235,6 +236,7 @@ class ControllerParams:
     status_period_ns: int | None = None   # heartbeat period (default: the drive's)
     supervision: Supervision = Supervision()
     on_actuator_fault: OnActuatorFault = OnActuatorFault.STOP
+    skip_limit: float | None = None       # real time: stop (OVERRUN) past this fraction of skipped slots
 
     def __post_init__(self) -> None:
         if not self.period_s > 0:
@@ -250,6 +252,8 @@ class ControllerParams:
         if not 0 <= self.sensor_wait_ns < self.period_ns:
             raise ConfigError(f"--sensor-wait must be in [0, 1) periods, got "
                               f"{self.sensor_wait_ns} ns")
+        if self.skip_limit is not None:
+            SkipLimit(self.skip_limit, 1)      # the same checks as the run's
 
     @property
     def period_ns(self) -> int:
@@ -689,6 +693,8 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
         if start_ns <= now:
             start_ns += ((now - start_ns) // period_ns + 1) * period_ns
         sched = FixedRateSchedule(period_ns, start_ns)
+        skips = None if params.skip_limit is None else \
+            SkipLimit(params.skip_limit, max(1, round(SKIP_WINDOW_S * 1e9 / period_ns)))
         hold: _Hold | None = None
         last_used = -1                  # bus stamp of the measurement the last step used
         while True:
@@ -702,6 +708,9 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
                 node.fail(Fault.OPERATOR_STOP, f"stopped by {stop.reason}")
                 run.reason = f"stopped by {stop.reason}"
                 break
+            if skips is not None and hold is None and (over := skips.ran(slot)) is not None:
+                node.fail(Fault.OVERRUN, f"the loop cannot hold its period: {over[0]} of the last "
+                          f"{over[1]} slots skipped by overruns (--skip-limit {skips.fraction:g})")
             send_all(send, drive.begin_cycle(slot), due + period_ns // 4)
             while True:
                 rx = poll(woke)

@@ -80,6 +80,7 @@ class Fault(IntEnum):
     ACTUATOR_FAULT = 7  # controller: the actuator reported a safe state or a fault
     OPERATOR_STOP = 8  # either: a human asked for it
     INTERNAL = 9  # either: anything else (a bug)
+    OVERRUN = 10  # controller: the real-time loop skipped more slots than its limit
 
 
 class Node(IntEnum):

@@ -57,7 +57,7 @@ CASE_KEYS = {"name", "description", "scenario", "case", "mode", "bus", "actuator
              "expect"}
 STATE_NAMES = ("INIT", "READY", "RUNNING", "SAFE_STOP", "FAULT")
 FAULT_NAMES = ("NONE", "WATCHDOG_TIMEOUT", "SENSOR_TIMEOUT", "HEARTBEAT_TIMEOUT", "BAD_FRAME_LIMIT",
-               "NUMERICAL", "OUT_OF_RANGE", "ACTUATOR_FAULT", "OPERATOR_STOP", "INTERNAL")  # hil.protocol.Fault
+               "NUMERICAL", "OUT_OF_RANGE", "ACTUATOR_FAULT", "OPERATOR_STOP", "INTERNAL", "OVERRUN")  # hil.protocol.Fault
 # expect key -> what it checks (the README lists the same)
 EXPECT_KEYS = {
     "completed": "the run reached its last sample (bool)",
