@@ -116,9 +116,11 @@ def realtime_pair(spawn: Any, tmp: Path, *, steps_c: int, emulator: list[str] = 
                   controller: list[str] = (), period_s: float = PERIOD_S) -> tuple[Any, Any]:
     emu = spawn("emulate", "part-a", *period_args(period_s), "--mode", "realtime", "--steps", "0",
                 "--report", str(tmp / "e.json"), *emulator, name="emulator")
+    # --skip-limit 0: these tests are about the timeouts and the frames; the skip limit has its
+    # own tests on a simulated clock (tests/test_bench_runners.py)
     ctl = spawn("control", "part-a", *period_args(period_s), "--no-log", "--mode", "realtime",
-                "--steps", str(steps_c), "--report", str(tmp / "c.json"), *controller,
-                name="controller")
+                "--steps", str(steps_c), "--skip-limit", "0", "--report", str(tmp / "c.json"),
+                *controller, name="controller")
     return emu, ctl
 
 
@@ -168,7 +170,7 @@ def test_lockstep_over_vcan_is_bit_identical_to_the_simulation(vcan0: str, spawn
 
 def test_realtime_10000_cycles_lose_no_frame(vcan0: str, spawn: Any, tmp_path: Path) -> None:
     # at the scenario's 1 kHz even in the guest: the heaviest load on the bus, and where the
-    # guest cannot hold that rate it overruns (no --skip-limit), which loses no frame either.
+    # guest cannot hold that rate it overruns, which loses no frame either.
     # A stall of the machine longer than the watchdog trips it (a safe reaction, reported
     # below): the controller then holds (--on-actuator-fault wait) and keeps answering, so
     # every frame can still be counted; the heartbeat supervision gets the same 2 s
@@ -176,7 +178,7 @@ def test_realtime_10000_cycles_lose_no_frame(vcan0: str, spawn: Any, tmp_path: P
         spawn, tmp_path, steps_c=10000, period_s=SC.period_s,
         emulator=["--watchdog-ms", "100", "--rt-priority", "60", "--peer-timeout-ms", "2000"],
         controller=["--sensor-timeout-ms", "2000", "--rt-priority", "50", "--peer-timeout-ms", "2000",
-                    "--on-actuator-fault", "wait", "--skip-limit", "0"])
+                    "--on-actuator-fault", "wait"])
     assert ctl.wait(120) == 0, ctl.output()
     time.sleep(0.2)
     emu.signal(signal.SIGTERM)
@@ -402,7 +404,8 @@ def test_second_controller_on_the_bus_is_detected(vcan0: str, spawn: Any, tmp_pa
     both exit 1, none runs on."""
     emu = spawn("emulate", "part-a", *period_args(), "--mode", "realtime", "--steps", "0",
                 "--watchdog-ms", "100", "--report", str(tmp_path / "e.json"), name="emulator")
-    ctls = [spawn("control", "part-a", *period_args(), "--no-log", "--mode", "realtime", "--steps", "100000",
+    ctls = [spawn("control", "part-a", *period_args(), "--no-log", "--mode", "realtime", "--skip-limit", "0",
+                  "--steps", "100000",
                   "--report", str(tmp_path / f"c{i}.json"), name=f"controller{i}") for i in range(2)]
     rcs = [c.wait(60) for c in ctls]
     emu.signal(signal.SIGTERM)
