@@ -75,17 +75,17 @@ class FixedRateSchedule:
         return True
 
 
-SKIP_WINDOW_S = 1.0         # ... over the last second
-SKIP_MIN_SLOTS = 50         # judged once this many slots have passed (a lone first overrun is not a rate)
+SKIP_WINDOW_S = 1.0         # hil control --skip-limit: the fraction is of the last second's slots
 
 
 class SkipLimit:
     """More than ``fraction`` of the slots of the last ``window`` skipped by overruns.
 
-    ``ran(slot)`` once per cycle that ran, in slot order: (slots skipped, slots) of the window
-    ending at ``slot`` when that is over the limit, else None. Before a full window has
-    passed the window is the slots since the first cycle (once SKIP_MIN_SLOTS have passed), so
-    a loop that cannot hold its rate from the start is stopped within its first 50 slots."""
+    ``ran(slot)`` once per cycle that ran, in slot order: (slots skipped, window) when the
+    window ending at ``slot`` is over the limit, else None. Judged only over a full window, so
+    a hiccup at start-up (measured in the guest under load: 12 of the first 53 slots skipped
+    while the loop warmed up, then 11 % over the run) is not taken for a loop that cannot
+    hold its rate."""
 
     __slots__ = ("fraction", "window", "_ran", "_first")
 
@@ -106,11 +106,10 @@ class SkipLimit:
         q.append(slot)
         while q[0] <= slot - self.window:
             q.popleft()
-        span = min(self.window, slot - self._first + 1)
-        if span < SKIP_MIN_SLOTS:
+        if slot - self._first + 1 < self.window:
             return None
-        skipped = span - len(q)
-        return (skipped, span) if skipped > self.fraction * span else None
+        skipped = self.window - len(q)
+        return (skipped, self.window) if skipped > self.fraction * self.window else None
 
 
 # ------------------------------------------------------------------------------- OS settings

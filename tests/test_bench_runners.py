@@ -223,8 +223,8 @@ def test_realtime_controller_on_a_simulated_clock_equals_lockstep() -> None:
 
 def test_realtime_controller_stops_with_overrun_when_it_cannot_hold_its_period() -> None:
     """From cycle 200 on every cycle takes 1.2 periods: each skips the next slot (half the
-    slots skipped). With --skip-limit 0.2 the loop stops with OVERRUN once more than 20 % of
-    the last second's slots (here: of the slots since the start) were skipped, not later."""
+    slots skipped). With --skip-limit 0.2 the loop stops with OVERRUN at the first full
+    second (1000 slots), where 400 of them were skipped."""
     clock = SimulatedClock(0)
     fake, _ = answering_plant(clock, lambda k: 0 if k < 200 else MS + MS // 5)
     c = cn.run_realtime(fake, make_controller(SC),
@@ -232,9 +232,9 @@ def test_realtime_controller_stops_with_overrun_when_it_cannot_hold_its_period()
                                             skip_limit=0.2), clock=clock)
     assert c.exit_code == 1 and c.node is not None and c.node.fault is Fault.OVERRUN
     assert "cannot hold its period" in c.reason and "--skip-limit 0.2" in c.reason
-    # 200 clean cycles, then one skip per cycle: after m of those the loop is at slot 200 + 2m,
-    # m skipped of 201 + 2m slots; over 20 % first at m = 68
-    assert c.skipped == 68 and c.overruns == 68
+    # slots 0-199 ran, then 200, 202, ...: at slot 1000 the window (0, 1000] lost 400 slots
+    assert c.skipped == 400 and c.overruns == 400
+    assert "400 of the last 1000 slots" in c.reason
     modes = [decode(f, d).mode for _, f, d in fake.sent if f == COMMAND_ID]  # type: ignore[union-attr]
     assert modes[-1] is Mode.SAFE_STOP
 
@@ -255,7 +255,7 @@ def test_realtime_controller_rides_out_overruns_under_its_skip_limit() -> None:
 
 def test_skip_limit_counts_the_slots_of_its_window() -> None:
     from hil.errors import ConfigError
-    from hil.realtime import SKIP_MIN_SLOTS, SkipLimit
+    from hil.realtime import SkipLimit
 
     lim = SkipLimit(0.25, 100)
     ran = [s for s in range(1000) if s % 4 != 3]      # exactly 1 in 4 skipped: never over 25 %
@@ -268,10 +268,11 @@ def test_skip_limit_counts_the_slots_of_its_window() -> None:
     after = {s: lim.ran(s) for s in range(527, 700)}
     assert after[527] == (26, 100) and after[599] == (26, 100)
     assert all(v is None for s, v in after.items() if s >= 600)
-    # before SKIP_MIN_SLOTS have passed nothing is judged, then the span is the slots so far
-    lim = SkipLimit(0.2, 1000)
-    assert lim.ran(0) is None and lim.ran(SKIP_MIN_SLOTS - 2) is None
-    assert lim.ran(SKIP_MIN_SLOTS) == (SKIP_MIN_SLOTS - 2, SKIP_MIN_SLOTS + 1)
+    # nothing is judged before a full window: 98 of the first 99 slots skipped pass, 98 of 100 not
+    lim = SkipLimit(0.2, 100)
+    assert lim.ran(0) is None and lim.ran(98) is None
+    lim = SkipLimit(0.2, 100)
+    assert lim.ran(0) is None and lim.ran(99) == (98, 100)
     for bad in (0.0, -0.1, 1.5, float("nan")):
         with pytest.raises(ConfigError, match="--skip-limit must be in"):
             SkipLimit(bad, 10)

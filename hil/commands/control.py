@@ -116,8 +116,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "an explicit re-arm, then control again (default: %(default)s)")
     p.add_argument("--skip-limit", type=float, default=DEFAULT_SKIP_LIMIT, metavar="F",
                    help="real time: more than this fraction of the slots of the last second "
-                        "skipped by overruns -> SAFE_STOP, fault OVERRUN, exit 1 (judged from "
-                        "the 50th slot on; 0 = off; default: %(default)s)")
+                        "skipped by overruns -> SAFE_STOP, fault OVERRUN, exit 1 (judged once the "
+                        "loop has run a second; 0 = off; default: %(default)s)")
     add_supervision_arguments(p, "plant")
     add_output_arguments(p)
     p.add_argument("--quiet", action="store_true", help="no progress line (cycles done, lateness so far) on stderr")
