@@ -154,7 +154,8 @@ def run_elsewhere(prog: str, argv: Sequence[str], fallback: str, info: Any,
     """Re-run ``hil PROG argv`` in the guest, else a private network namespace."""
     from hil.bench import MULTICAST_BUS
 
-    if os.environ.get("HIL_GUEST") == "uml":
+    from hil.guest import in_guest
+    if in_guest():
         raise TransportError("inside the guest but vcan0 is missing")
     order = {"auto": ("guest", "netns"), "guest": ("guest",), "netns": ("netns",),
              "none": ()}[fallback]

@@ -247,7 +247,8 @@ def run(args: argparse.Namespace) -> int:
     make_controller(scenario, model)
     _rt_priority(args.rt_priority)
     if args.bus.strip() == AUTO and not vcan_present() and not os.environ.get(ENV_BUS):
-        if os.environ.get("HIL_GUEST") == "uml":
+        from hil.guest import in_guest
+        if in_guest():
             raise TransportError("inside the guest but vcan0 is missing")
         order = {"auto": ("guest", "netns"), "guest": ("guest",), "netns": ("netns",),
                  "none": ()}[args.fallback]
@@ -329,7 +330,7 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
                                             f"{min(prio + 10, 99)})" if prio is not None
                                             else "without SCHED_FIFO (not permitted or off)")
              + "; watchdog and sensor timeout 100 ms")
-    # Inside the UML guest a real-time pair holds 5 ms, not 1 ms (hil.guest.GUEST_REALTIME_PERIOD_S):
+    # Inside the UML guest a real-time pair holds 2 ms, not 1 ms (hil.guest.GUEST_REALTIME_PERIOD_S):
     # the real-time runs use that period there, the lockstep runs the scenario's.
     rt_scenario, rt_argv = scenario, _scenario_argv(args)
     if "realtime" in modes:
