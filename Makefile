@@ -40,7 +40,7 @@ test: $(STAMP) rt-tools
 	$(BIN)/python -m pytest -q
 
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -m "not slow" -n auto
 
 bench: $(STAMP)
 	rc=0; for b in bench/bench_*.py; do $(BIN)/python $$b || { echo "$$b: exit $$?"; rc=1; }; done; exit $$rc

@@ -208,12 +208,16 @@ class VcanGuestItem(pytest.Item):
         return self.path, lineno, f"{name} [in the vcan guest]"
 
 
+@pytest.hookimpl(tryfirst=True)      # before -m deselects: the stand-ins carry the markers
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     if not _use_guest():
         return
     for i, item in enumerate(items):
         if item.get_closest_marker("vcan") is not None:
             items[i] = VcanGuestItem.from_parent(item.parent, name=item.name, original=item)
+            # booting the guest costs its session (100 s idle here): slow on this host, so
+            # `make test-fast` (-m "not slow") leaves the guest out; with vcan0 they run there
+            items[i].add_marker(pytest.mark.slow)
 
 
 def pytest_terminal_summary(terminalreporter: Any) -> None:

@@ -448,6 +448,7 @@ def _independent_session(net: canopen.Network, drive: Any, enc: Any, emcys: list
     enc.nmt.state = "PRE-OPERATIONAL"
 
 
+@pytest.mark.slow
 def test_probe_finds_the_emulated_nodes(virtual_bus: Any) -> None:
     from hil.drives.cia402.probe import format_table, probe
     with emulated_axis(virtual_bus):

@@ -219,6 +219,7 @@ with Recorder(sys.argv[1], config_doc=sc.raw, model_doc=model_to_dict(load_model
 """
 
 
+@pytest.mark.slow
 def test_sigkill_of_a_logged_sim_loses_at_most_the_stated_bound(tmp_path: Path) -> None:
     """SIGKILL of hil sim --log lost the writer's whole backlog (17.5k of 44.2k cycles reached the
     file).  The bound (logs/recorder.py): the open chunk plus the queue (1024 items when blocking)."""

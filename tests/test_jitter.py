@@ -254,6 +254,7 @@ netns = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("unshare") is None,
                            reason="needs root and unshare for the private network namespace")
 
 
+@pytest.mark.slow
 @netns
 def test_echo_and_closed_loops_run_with_their_breakdown(tmp_path: Path) -> None:
     assert main(["jitter", "--stages", "echo,closed", "--seconds", "1", "--rt-priority", "off",
@@ -271,6 +272,7 @@ def test_echo_and_closed_loops_run_with_their_breakdown(tmp_path: Path) -> None:
     assert len(read_cycles(tmp_path / "jitter.mcap")["cycle"]) > 0    # hil review reads it
 
 
+@pytest.mark.slow
 @netns
 def test_soak_detects_frames_dropped_on_purpose(tmp_path: Path) -> None:
     rc = main(["soak", "--duration", "3s", "--progress-s", "1",

@@ -346,6 +346,7 @@ def test_hil_sim_actuator_moteus(capsys: Any) -> None:
     assert '"ok": true' in out
 
 
+@pytest.mark.slow
 def test_probe_lists_the_servo_by_its_identification_registers(virtual_bus: Any) -> None:
     from hil.drives.moteus.probe import format_table, probe
     ch = f"probe-{id(virtual_bus)}"

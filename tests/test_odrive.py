@@ -147,8 +147,10 @@ def test_encoder_rate_and_resolution_settings() -> None:
 # ------------------------------------------------------------------------------ lockstep
 
 @contextmanager
-def emulated_odrive(transport: Any, case: int, steps: int, watchdog_ms: int = 1000
-                    ) -> Iterator[dict[str, Any]]:
+def emulated_odrive(transport: Any, case: int, steps: int, watchdog_ms: int = 1000,
+                    finish_s: float = 30.0) -> Iterator[dict[str, Any]]:
+    """The emulated ODrive in lockstep for `steps` cycles; at the end of the block it has
+    finish_s to complete them, then it is stopped (0 when the controller stops early)."""
     params = pn.EmulatorParams(RunMode.LOCKSTEP, PERIOD_NS, steps,
                                SafetyParams(watchdog_ms * 1_000_000), actuator=SC.actuator)
     out: dict[str, Any] = {}
@@ -163,7 +165,7 @@ def emulated_odrive(transport: Any, case: int, steps: int, watchdog_ms: int = 10
     try:
         yield out
     finally:
-        th.join(30)
+        th.join(finish_s)
         stop.set("test end")
         th.join(10)
         transport.close()
@@ -226,7 +228,7 @@ def test_watchdog_axis_error_stops_the_controller(virtual_bus: Callable[..., Any
                 time.sleep(0.4)
             return self.inner.step(*a)
 
-    with emulated_odrive(virtual_bus(), 0, 2000, watchdog_ms=100) as out:
+    with emulated_odrive(virtual_bus(), 0, 2000, watchdog_ms=100, finish_s=0) as out:
         ctl = run_controller(virtual_bus(), Stall(), 2000, drive)
     assert ctl.exit_code == 1 and "WATCHDOG_TIMER_EXPIRED" in ctl.reason, ctl.reason
     assert out["run"].node.watchdog_trips == 1

@@ -7,6 +7,8 @@ import io
 import subprocess
 import sys
 
+import pytest
+
 from hil.cycle import NO_TIMING, CycleRecord, CycleTiming
 from hil.progress import PREFIX, CycleProgress
 
@@ -91,6 +93,7 @@ def test_default_model_fit_reports_each_start_and_its_rms():
     assert any(s.startswith("g start 2/2") for s in bar.status)
 
 
+@pytest.mark.slow
 def test_compare_progress_lines_and_quiet(tmp_path):
     def compare(*extra: str) -> subprocess.CompletedProcess[str]:
         return subprocess.run([sys.executable, "-m", "hil", "compare", "--controller", "afwnc", "--scenario",

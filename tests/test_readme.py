@@ -150,7 +150,10 @@ def test_makefile_targets_are_what_the_readme_says():
     mk = (ROOT / "Makefile").read_text()
     assert re.search(r"^demo: .*\n\t\$\(BIN\)/hil demo$", mk, re.MULTILINE)
     assert re.search(r"^test: .*\n\t\$\(BIN\)/python -m pytest -q$", mk, re.MULTILINE)
-    assert re.search(r'^test-fast: .*\n\t\$\(BIN\)/python -m pytest -q -m "not slow"$', mk, re.MULTILINE)
+    assert re.search(r'^test-fast: .*\n\t\$\(BIN\)/python -m pytest -q -m "not slow" -n auto$', mk,
+                     re.MULTILINE)
+    readme = (ROOT / "README.md").read_text()
+    assert 'make test-fast   # without the tests marked slow, on every core (pytest -q -m "not slow" -n auto)' in readme
 
 
 def test_readme_synopsis_matches_the_cli():
