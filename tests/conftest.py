@@ -263,6 +263,19 @@ def _work_in_a_tmp_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Pat
 
 
 @pytest.fixture
+def chromium() -> str:
+    """Headless Chromium's binary (logs.browser); else skip, or fail with HIL_REQUIRE_TOOLS=1
+    (set by .ci/run, where `make test` installs it as root: make view-tools)."""
+    from logs.browser import chromium_binary
+    binary = chromium_binary()
+    if binary is None:
+        if os.environ.get("HIL_REQUIRE_TOOLS") == "1":
+            pytest.fail("HIL_REQUIRE_TOOLS=1 and no Chromium (make view-tools installs it as root)")
+        pytest.skip("no Chromium here (apt-get install chromium; make view-tools does it as root)")
+    return binary
+
+
+@pytest.fixture
 def vcan0() -> str:
     """'vcan0' when this kernel has it; else skip (or fail with HIL_REQUIRE_VCAN=1)."""
     if not _vcan_here():

@@ -25,7 +25,9 @@ Recording: the controller process of every run records it to MCAP (hil control's
 frames, events), runs/YYYYmmdd-HHMMSS-demo-{mode}-{case:02d}.mcap, unless --no-log; the
 output lists the files (`hil log info`, `hil review`, `hil replay` read them).  --rerun
 [spawn|serve|URL|FILE.rrd] streams every run live to Rerun (one viewer for all runs; FILE.rrd
-becomes FILE-{mode}-{case:02d}.rrd).
+becomes FILE-{mode}-{case:02d}.rrd).  The viewer runs on this host: from the private network
+namespace it is reached through a Unix socket (hil.relay); the guest cannot reach it, so with
+a viewer as the target 'auto' falls back to the namespace only, and --fallback guest is refused.
 
 Exit status: 0 when every run completed (and lockstep matched the simulation bit for bit),
 1 otherwise (a run that diverged, i.e. whose pendulum fell or whose state went non-finite,
@@ -127,7 +129,8 @@ def _scenario_argv(args: argparse.Namespace) -> list[str]:
     return argv
 
 
-def _rerun_argv(args: argparse.Namespace) -> list[str]:
+def _rerun_argv(args: argparse.Namespace, rerun: str | None = None) -> list[str]:
+    """This demo's command line for a re-run elsewhere (rerun: its --rerun target there)."""
     argv = [sys.executable, "-m", "hil", "demo", *_scenario_argv(args), "--mode", args.mode,
             "--fallback", "none"]
     argv += ["--rt-priority", str(args.rt_priority)]
@@ -139,9 +142,27 @@ def _rerun_argv(args: argparse.Namespace) -> list[str]:
         argv.append("--quiet")
     if args.no_log:
         argv.append("--no-log")
-    if args.rerun:
-        argv += ["--rerun", args.rerun, "--rerun-every", str(args.rerun_every)]
+    if rerun or args.rerun:
+        argv += ["--rerun", rerun or args.rerun, "--rerun-every", str(args.rerun_every)]
     return argv
+
+
+def _live_on_host(args: argparse.Namespace) -> bool:
+    """--rerun names a viewer (spawn, serve, a URL) rather than a file."""
+    return bool(args.rerun) and not args.rerun.endswith(".rrd")
+
+
+def _loopback_port(target: str) -> int:
+    """The port of a rerun+http://127.0.0.1:PORT/... target (only loopback crosses the relay)."""
+    from urllib.parse import urlsplit
+
+    from hil.errors import ConfigError
+
+    u = urlsplit(target.replace("rerun+", "", 1))
+    if u.hostname not in ("127.0.0.1", "localhost") or u.port is None:
+        raise ConfigError(f"--rerun {target}: from the private network namespace only a viewer on "
+                          "this host's loopback (rerun+http://127.0.0.1:PORT/proxy) can be reached")
+    return u.port
 
 
 def _log_path(scenario: Any, mode: str, index: int, stamp: float) -> Path:
@@ -213,7 +234,9 @@ def _in_guest(args: argparse.Namespace) -> int | None:
 
 
 def _in_netns(args: argparse.Namespace) -> int | None:
-    """Re-run this demo in a private network namespace over udp_multicast."""
+    """Re-run this demo in a private network namespace over udp_multicast.  A live view on this
+    host (--rerun spawn|serve|URL) is started here and reached from inside through hil.relay."""
+    from hil import relay
     from hil.bench import MULTICAST_BUS
 
     unshare, ip = shutil.which("unshare"), shutil.which("ip")
@@ -225,9 +248,27 @@ def _in_netns(args: argparse.Namespace) -> int | None:
     ns = [unshare, "--net"] if os.geteuid() == 0 else [unshare, "--map-root-user", "--net"]
     script = f'{ip} link set lo up && {ip} route add 224.0.0.0/4 dev lo && exec "$@"'
     env = dict(os.environ, HIL_DEMO_VIA="netns", HIL_BUS=MULTICAST_BUS)
-    rc = subprocess.run([*ns, "--", "sh", "-c", script, "hil-netns", *_rerun_argv(args)],
-                        env=env, check=False).returncode
-    return rc
+    viewer, host_side, sock_dir, inner = None, None, None, None
+    try:
+        if _live_on_host(args):
+            viewer, target = live_viewer(args.rerun)
+            port = _loopback_port(target)
+            sock_dir = tempfile.mkdtemp(prefix="hil-relay-")
+            path = os.path.join(sock_dir, "rerun.sock")
+            host_side = relay.unix_to_tcp(path, port)
+            env[relay.ENV] = f"{path}:{port}"
+            inner = f"rerun+http://127.0.0.1:{port}/proxy"
+            if viewer is not None:
+                _info(args, f"hil demo: live view at {viewer[1]}")
+        return subprocess.run([*ns, "--", "sh", "-c", script, "hil-netns", *_rerun_argv(args, inner)],
+                              env=env, check=False).returncode
+    finally:
+        if host_side is not None:
+            host_side.close()
+        if viewer is not None:
+            viewer[0].stop()
+        if sock_dir is not None:
+            shutil.rmtree(sock_dir, ignore_errors=True)
 
 
 VIA = {"guest": "inside the User-Mode-Linux guest (hil/guest), a real SocketCAN vcan0",
@@ -252,6 +293,13 @@ def run(args: argparse.Namespace) -> int:
             raise TransportError("inside the guest but vcan0 is missing")
         order = {"auto": ("guest", "netns"), "guest": ("guest",), "netns": ("netns",),
                  "none": ()}[args.fallback]
+        if _live_on_host(args) and "guest" in order:   # the guest has no network to this host
+            if args.fallback == "guest":
+                raise ConfigError(f"--rerun {args.rerun} with --fallback guest: the guest cannot reach "
+                                  "a viewer on this host; use --fallback netns, or --rerun FILE.rrd")
+            order = ("netns",)
+            _info(args, f"hil demo: --rerun {args.rerun}: the live view is on this host, which the "
+                        "User-Mode-Linux guest cannot reach: the private network namespace is used")
         for how in order:
             rc = (_in_guest if how == "guest" else _in_netns)(args)
             if rc is not None:
@@ -356,6 +404,8 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
     results: list[dict[str, Any]] = []
     ok = True
     stamp = time.time()
+    from hil import relay
+    inside = relay.from_env()        # in the namespace: the host's viewer through hil.relay
     viewer, target = live_viewer(args.rerun) if args.rerun else (None, None)
     if viewer is not None:
         info(f"hil demo: live view at {viewer[1]}")
@@ -418,6 +468,8 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
             shutil.rmtree(tmp, ignore_errors=True)
         if viewer is not None:
             viewer[0].stop()
+        if inside is not None:
+            inside.close()
 
     if args.json:
         def plain(m: Any) -> Any:
