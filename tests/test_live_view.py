@@ -172,7 +172,10 @@ def test_live_view_of_hil_demo_from_the_namespace_in_headless_chromium(tmp_path:
     with open(log, "wb") as f:
         p = subprocess.Popen([sys.executable, "-m", "hil", "demo", "--fallback", "netns", "--mode", "lockstep",
                               "--rerun", "serve", "--no-log", "--set", "duration_s=200"],
-                             stdout=f, stderr=subprocess.STDOUT, cwd=tmp_path, start_new_session=True)
+                             stdout=f, stderr=subprocess.STDOUT, cwd=tmp_path, start_new_session=True,
+                             # Ctrl-C reaches it even when this suite was started in the background
+                             # (which starts it with SIGINT ignored, and a child inherits that)
+                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         line = _read_until(log, "hil demo: live view at ", p, 300)
         url = line.split("live view at ", 1)[1].strip()

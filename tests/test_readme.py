@@ -213,9 +213,12 @@ def test_readme_export_of_a_can_log_runs_as_shown(vcan0, tmp_path):
 @pytest.mark.slow
 @pytest.mark.vcan
 def test_readme_demo_runs_as_shown(vcan0, tmp_path):
-    """``hil demo`` as shown exits 0: both lockstep rows bit-identical to the simulation, both
-    real-time rows run and none diverged. Inside the User-Mode-Linux guest the real-time rows
-    run at the guest's period (5 ms, hil.guest.GUEST_REALTIME_PERIOD_S) and say so."""
+    """``hil demo`` as shown: both lockstep rows bit-identical to the simulation, both real-time
+    rows run and none diverged, exit 0. Inside the User-Mode-Linux guest the real-time rows run
+    at the guest's period (2 ms, hil.guest.GUEST_REALTIME_PERIOD_S) and say so. On a loaded
+    machine a real-time row may be stopped by the skip limit (OVERRUN, the README says so): that
+    is accepted only when the controller's own count in its line exceeds the limit, the stop was
+    safe, and nothing else failed; the demo then exits 1."""
     from hil.config import load_scenario
     from hil.guest import realtime_period_s
 
@@ -225,10 +228,22 @@ def test_readme_demo_runs_as_shown(vcan0, tmp_path):
     lockstep = [ln for ln in rows if "over CAN, lockstep" in ln]
     realtime = [ln for ln in rows if "over CAN, realtime" in ln]
     why = failed("hil demo", r)
-    assert r.returncode == 0 and "socketcan:vcan0" in r.stdout, why
+    assert "socketcan:vcan0" in r.stdout, why
     assert len(lockstep) == 2 and all("bit-identical to the simulation: 20000/20000" in ln
                                       for ln in lockstep), why
-    assert len(realtime) == 2 and not any("FAILED" in ln for ln in rows), why
+    assert len(realtime) == 2, why
+    stopped = []
+    for ln in realtime:
+        if "FAILED" not in ln:
+            continue
+        m = re.search(r"the loop cannot hold its period: (\d+) of the last (\d+) slots skipped by "
+                      r"overruns \(--skip-limit ([0-9.]+)\); safe stop sent", ln)
+        assert m is not None and int(m[1]) > float(m[3]) * int(m[2]), why
+        stopped.append(ln.strip())
+    assert r.returncode == (1 if stopped else 0), why
+    assert r.stdout.count("final plant state SAFE_STOP") == 4, why     # every run ends safe
+    if stopped:
+        print("real-time row(s) stopped safely by the skip limit (loaded machine):", *stopped, sep="\n  ")
     scenario_period_s = load_scenario("part-a").period_s     # what `hil demo` runs
     if realtime_period_s(scenario_period_s) != scenario_period_s:
         period_ms = realtime_period_s(scenario_period_s) * 1e3

@@ -430,7 +430,8 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
                     info(f"    log {log}")
                 else:
                     log = None
-                entry: dict[str, Any] = {"case": case.name, "mode": mode, "ok": pair.ok,
+                entry: dict[str, Any] = {"case": case.name, "mode": mode, "period_s": sc.period_s,
+                                         "ok": pair.ok,
                                          "log": None if log is None else str(log),
                                          "emulator_rc": pair.emulator_rc,
                                          "controller_rc": pair.controller_rc,
@@ -447,7 +448,6 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
                     continue
                 m = _metrics_of(sc, pair.emulator_trace)
                 entry["metrics"] = m
-                entry["period_s"] = sc.period_s
                 fell = _fell(sc, pair.emulator_trace)
                 if fell is not None:        # a diverged run is a failure, not a footnote
                     entry["ok"] = False
@@ -502,7 +502,7 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
             if r["case"] != case.name:
                 continue
             label = f"over CAN, {r['mode']}"
-            if r.get("period_s", scenario.period_s) != scenario.period_s:
+            if r["period_s"] != scenario.period_s:
                 label += f", {r['period_s'] * 1e3:g} ms"
             if "metrics" not in r:
                 why = (r.get("controller") or {}).get("reason") or \
