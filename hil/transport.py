@@ -50,6 +50,9 @@ VCAN = "vcan0"
 ENV_BUS = "HIL_BUS"                     # the bus 'auto' falls back to (set by hil demo)
 DEFAULT_RCVBUF = 8 << 20                # bytes asked for; the kernel doubles what it grants
 DEFAULT_SEND_BUDGET_NS = 2_000_000      # retry budget of send() when the caller gives no deadline
+# send errors that are not a busy bus: the interface is down or gone, so a retry within the
+# cycle cannot succeed (it would only spin the cycle past its slot): dropped at once, counted
+NOT_BUSY = frozenset({"ENETDOWN", "ENXIO", "ENODEV"})
 RETRY_BACKOFF_NS = 100_000              # sleep between send attempts
 ECHO_WINDOW = 512                       # own frames remembered for loop-back suppression
 ECHOING_INTERFACES = frozenset({"udp_multicast"})
@@ -265,7 +268,8 @@ class CanTransport:
     # ---------------------------------------------------------------- send
     def send(self, arbitration_id: int, data: bytes, deadline_ns: int | None = None) -> bool:
         """Send one frame (classic, or CAN FD on an fd transport); retry busy-bus errors until
-        deadline_ns (None: 2 ms from now; 0 or past: one attempt). -> True if sent, False if
+        deadline_ns (None: 2 ms from now; 0 or past: one attempt); a down or missing interface
+        (NOT_BUSY) is not retried. -> True if sent, False if
         dropped (counted). Never raises for a busy bus. A frame too long for the link (more than
         8 bytes classic, more than 64 or not a valid FD length) is a caller's bug: ValueError."""
         stats = self.stats
@@ -295,7 +299,11 @@ class CanTransport:
             try:
                 attempt()
             except (can.CanError, OSError) as exc:
-                stats.tx_errors[_error_kind(exc)] += 1
+                kind = _error_kind(exc)
+                stats.tx_errors[kind] += 1
+                if kind in NOT_BUSY:
+                    stats.tx_dropped += 1
+                    return False
                 now = self.clock.now_ns()
                 if deadline_ns is None:
                     deadline_ns = now + DEFAULT_SEND_BUDGET_NS

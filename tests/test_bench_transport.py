@@ -105,6 +105,22 @@ def test_a_full_bus_drops_the_frame_at_the_deadline_and_never_raises(exc: Except
     t.close()
 
 
+@pytest.mark.parametrize("exc", [OSError(errno.ENETDOWN, "Network is down"),
+                                 can.CanOperationError("Failed to transmit: Network is down", errno.ENETDOWN),
+                                 OSError(errno.ENXIO, "No such device or address")])
+def test_a_down_interface_drops_the_frame_at_once_without_retrying(exc: Exception) -> None:
+    """ip link set vcan0 down: a retry cannot succeed within the cycle, so the frame is dropped
+    and counted on the first attempt and no time is spent (before, the cycle spun to its
+    deadline and its loop skipped slots: the real-time campaign's rt-bus-down case then stopped
+    on OVERRUN instead of its sensor timeout)."""
+    clock = SimulatedClock(1000)
+    t = CanTransport(FlakyBus(10**9, exc), BusSpec("flaky", "x"), clock=clock)
+    assert t.send(0x100, bytes(8), deadline_ns=1000 + 450_000) is False
+    assert t.stats.tx_dropped == 1 and t.stats.tx_frames == 0 and t.stats.tx_retries == 0
+    assert sum(t.stats.tx_errors.values()) == 1 and clock.now_ns() == 1000
+    t.close()
+
+
 # ------------------------------------------------------------------------------- receive
 
 def test_recv_drops_extended_remote_error_and_fd_frames(virtual_bus: Any) -> None:
