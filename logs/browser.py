@@ -67,7 +67,8 @@ class _DevTools:
                 (os.POSIX_SPAWN_OPEN, 0, os.devnull, os.O_RDONLY, 0),
                 (os.POSIX_SPAWN_OPEN, 1, os.devnull, os.O_WRONLY, 0),
                 (os.POSIX_SPAWN_OPEN, 2, os.devnull, os.O_WRONLY, 0),
-                (os.POSIX_SPAWN_DUP2, keep3, 3), (os.POSIX_SPAWN_DUP2, keep4, 4)])
+                (os.POSIX_SPAWN_DUP2, keep3, 3), (os.POSIX_SPAWN_DUP2, keep4, 4)],
+                setpgroup=0)      # its own process group: its helper processes end with it
         finally:
             for fd in (to_browser, from_browser, keep3, keep4):
                 os.close(fd)
@@ -119,14 +120,20 @@ class _DevTools:
                 os.close(fd)
             except OSError:
                 pass
-        if self.poll() is None:
-            os.kill(self.pid, signal.SIGTERM)
-            deadline = time.monotonic() + 10.0
-            while self.poll() is None and time.monotonic() < deadline:
-                time.sleep(0.05)
-            if self.poll() is None:
-                os.kill(self.pid, signal.SIGKILL)
-                self.status = os.waitstatus_to_exitcode(os.waitpid(self.pid, 0)[1])
+        # the whole group: the browser and its helpers, which write to the profile until they
+        # exit. SIGTERM; SIGKILL after 10 s; returns when none of them is left.
+        try:
+            os.killpg(self.pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+        deadline = time.monotonic() + 10.0
+        while True:
+            self.poll()         # reap the browser itself (an unreaped leader keeps the group)
+            try:
+                os.killpg(self.pid, signal.SIGKILL if time.monotonic() > deadline else 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.05)
 
 
 def screenshot_page(url: str, png: str | Path | None = None, *, size: tuple[int, int] = (1400, 880),
@@ -153,7 +160,9 @@ def screenshot_page(url: str, png: str | Path | None = None, *, size: tuple[int,
             Path(png).parent.mkdir(parents=True, exist_ok=True)
             Path(png).write_bytes(picture)
 
-    with tempfile.TemporaryDirectory(prefix="hil-chromium-") as profile:
+    # (ignore_cleanup_errors: a profile file written as the last helper exits must not turn a
+    # picture that was taken into an error)
+    with tempfile.TemporaryDirectory(prefix="hil-chromium-", ignore_cleanup_errors=True) as profile:
         dt = _DevTools(binary, size, profile)
         try:
             target = dt.call("Target.createTarget", {"url": url})["targetId"]
