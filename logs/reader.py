@@ -186,6 +186,8 @@ class LogFile:
             self.metadata: dict[str, dict[str, str]] = {}
             self.schemas: dict[int, tuple[str, str, bytes]] = {}
             self.channel_defs: dict[int, tuple[int, str, str]] = {}    # id -> (schema id, topic, encoding)
+            self.channel_meta: dict[int, dict[str, str]] = {}          # id -> the channel's metadata
+            self.attachment_times: dict[str, tuple[int, int]] = {}     # name -> (log_time, create_time)
             self.loose: dict[int, list[int]] = {}                      # top-level messages (unchunked files)
             self.library = ""
             self.data_end = False
@@ -302,11 +304,11 @@ class LogFile:
                     elif self.chunks:
                         self.chunks[-1].index_ok = False
                 elif op == OP_ATTACHMENT:
-                    r.u64()
-                    r.u64()
+                    times = (r.u64(), r.u64())
                     name, media = r.string(), r.string()
                     data = bytes(r.raw(r.u64()))
                     self.attachments[name] = (media, data)
+                    self.attachment_times[name] = times
                 elif op == OP_METADATA:
                     name = r.string()
                     self.metadata[name] = r.strmap()
@@ -318,6 +320,7 @@ class LogFile:
                     cid, sid = r.u16(), r.u16()
                     topic, enc = r.string(), r.string()
                     self.channel_defs[cid] = (sid, topic, enc)
+                    self.channel_meta[cid] = r.strmap()
                 elif op == OP_MESSAGE:
                     self.loose.setdefault(r.u16(), []).append(pos)
                 elif op == OP_HEADER:
@@ -444,6 +447,7 @@ class LogFile:
                 cid, sid = r.u16(), r.u16()
                 topic, enc = r.string(), r.string()
                 self.channel_defs[cid] = (sid, topic, enc)
+                self.channel_meta[cid] = r.strmap()
             pos = end
         return {k: np.asarray(v, dtype=np.int64) for k, v in offs.items()}
 

@@ -13,6 +13,7 @@ import pytest
 from hil.cli import main
 from hil.faults.spec import PROCESS_KINDS, FaultKind
 from hil.studies.campaign import load_campaign
+from logs.reader import read_events
 
 pytestmark = [pytest.mark.vcan, pytest.mark.slow]
 
@@ -49,6 +50,11 @@ def test_realtime_campaign_process_and_bus_faults_on_vcan(vcan0: str, tmp_path: 
         # even a run spoiled by a stall crashes nothing and kills only what the case kills
         assert not [ch for ch in bad if ch["name"] in TIMING_FREE], (c["name"], bad)
         applied = [t for t, what in rt["timeline"] if what.startswith("applied")]
+        if c["evidence"]["log"]:      # each fault applied is an event in the case's MCAP
+            logged = {e.message for e in read_events(c["evidence"]["log"])}
+            missing = [w for _, w in rt["timeline"] if w.startswith("applied")
+                       and w.removeprefix("applied: ") not in logged]
+            assert not missing, (c["name"], missing, rt["log_detail"])
         for t in applied[:1]:      # the first process fault fires at its start_s (1 s) after the
             assert 1000 <= t <= 1000 + 100 + rt["stall_ms"], (c["name"], rt["timeline"])  # first COMMAND
     passed = [n for n, c in by_name.items() if c["status"] == "PASS"]

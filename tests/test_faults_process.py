@@ -128,3 +128,39 @@ def test_the_start_up_flush_ends_at_the_first_frame_that_arrived_after_it_began(
     assert flush(stream, node, now) == 50      # stamps now-49 .. now ms dropped
     assert stream.polled == 51                 # the one stamped after `now` went to the node
     assert node.sensor is not None and node.sensor.sample == 51
+
+
+def test_the_faults_a_runner_applied_become_events_in_the_controllers_log(tmp_path: Path) -> None:
+    """What a real-time case's runner saw (its SIGSTOP / SIGCONT of a real child, the emulator's
+    scheduled fault, the plant's latch) lands in the controller's MCAP, placed by time."""
+    import subprocess
+    import time
+
+    from hil.studies.rtcase import _annotate
+    from logs.reader import read_events
+    from logs.testing import synthetic_records, write_log
+
+    log = tmp_path / "case.mcap"
+    write_log(log, synthetic_records(400))                 # cycle k at 1e12 ns + k ms
+    origin = 1_000_000_000_000 + 50 * MS
+    faults = parse_faults([{"kind": "node_stop", "target": "plant", "start_s": 0.1, "duration_s": 0.05},
+                           {"kind": "drop", "target": "COMMAND", "start_s": 0.02, "count": 3}])
+    child = subprocess.Popen(["sleep", "30"])
+    try:
+        pf = process.ProcessFaults({"plant": child.pid}, plan(faults, "vcan0"))
+        pf.run(time.monotonic_ns() - 10**9)                  # both actions are due: applied at once
+    finally:
+        child.kill()
+        child.wait()
+    assert [a.what for a, _ in pf.done] == [STOP, CONT]
+    # the runner's clock is this machine's monotonic one; place the applied actions in the run
+    pf.done[:] = [(a, origin + a.at_ns) for a, _ in pf.done]
+    detail = _annotate(str(log), origin, MS, [faults[1]], pf, {"state": "SAFE_STOP", "fault": "WATCHDOG"},
+                       origin + 250 * MS)
+    assert detail == "4 fault events added to it (hil.annotations)"
+    got = [(e.cycle, e.source, e.kind, e.message) for e in read_events(log)]
+    assert got == [
+        (70, "plant", "FAULT_START", f"emulator: {faults[1].describe()} (its scheduled start)"),
+        (150, "campaign", "FAULT_START", "SIGSTOP plant (fault[0])"),
+        (200, "campaign", "FAULT_END", "SIGCONT plant (fault[0])"),
+        (300, "plant", "PLANT_FAULT", "plant latched SAFE_STOP WATCHDOG")]

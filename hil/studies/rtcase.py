@@ -299,6 +299,35 @@ def run_realtime_case(c: Any, sc: Any, work: Path, log: str | None,
     return make_observed(**_observe(c, sc, pair, mon, faults, node_faults, log, work))
 
 
+def _annotate(log: str, origin: int | None, period_ns: int, node_faults: list[FaultSpec],
+              faults: ProcessFaults | None, emu: dict[str, Any], plant_ns: int | None) -> str:
+    """Put what this runner saw into the controller's log as events (logs.annotate): each fault
+    the emulator applies (at its scheduled start), each process or interface fault applied here,
+    the plant's latch; the controller could not record them (stopped, killed, another process)."""
+    from hil.errors import LogError
+    from hil.faults.process import CONT, UP
+    from logs.annotate import Annotation, add_events
+
+    events = []
+    if origin is not None:
+        events += [Annotation(origin + f.window(period_ns, False)[0], "FAULT_START",
+                              f"emulator: {f.describe()} (its scheduled start)", source="plant")
+                   for f in node_faults]
+    for a, at in (faults.done if faults is not None else ()):
+        events.append(Annotation(at, "FAULT_END" if a.what in (CONT, UP) else "FAULT_START",
+                                 f"{a.what} {a.target} (fault[{a.fault}])"))
+    if plant_ns is not None:
+        events.append(Annotation(plant_ns, "PLANT_FAULT", f"plant latched {emu.get('state', '?')} "
+                                 f"{emu.get('fault', '?')}", source="plant"))
+    if not events:
+        return "no fault events to add"
+    try:
+        add_events(log, events, by="campaign")
+    except (LogError, OSError) as exc:
+        return f"the {len(events)} fault events could not be added to it: {exc}"
+    return f"{len(events)} fault events added to it (hil.annotations)"
+
+
 def _observe(c: Any, sc: Any, pair: Any, mon: Monitor, faults: ProcessFaults | None,
              node_faults: list[FaultSpec], log: str | None, work: Path) -> dict[str, Any]:
     emu, ctl = pair.emulator, pair.controller
@@ -370,6 +399,8 @@ def _observe(c: Any, sc: Any, pair: Any, mon: Monitor, faults: ProcessFaults | N
             ev.log_detail = f"{type(exc).__name__}: {exc}"
     elif log:
         ev.log_detail = "the controller was killed: its log has no footer"
+    if log and Path(log).exists():
+        ev.log_detail += "; " + _annotate(log, origin, period_ns, node_faults, faults, emu, plant_ns)
     ev.stall_ms = round(mon.stall_ns / 1e6, 3)
     if mon.stall_at_ns is not None and mon.stall_ns >= 20_000_000:
         ev.timeline.append((ms(mon.stall_at_ns), f"the machine stalled {mon.stall_ns / 1e6:.1f} ms "
