@@ -28,7 +28,7 @@ from controller.reference import Reference
 from controller.tables import convert, build
 from hil.drives import ActuatorConfig, check_available, link_of
 from hil.errors import ConfigError
-from hil.faults.spec import FaultSpec, parse_faults
+from hil.faults.spec import FaultSpec, check_faults_fit, parse_faults
 from plant_emulator.pendulum import PendulumParams
 from plant_emulator.sensor import SensorParams
 
@@ -173,12 +173,14 @@ def scenario_from_document(doc: dict[str, Any]) -> Scenario:
     for i, c in enumerate(cases):
         if len(c.x0) != 2:
             raise ConfigError(f"cases[{i}].x0 must be [x1_rad, x2_rad_s], got {list(c.x0)}")
+    faults = parse_faults(doc.get("fault"), "fault")
+    check_faults_fit(faults, actuator.kind)
     return Scenario(
         name=convert(doc.get("name", "unnamed"), str, "name"),
         description=convert(doc.get("description", ""), str, "description"),
         duration_s=duration_s, period_s=period_s, plant=plant, sensor=sensor, reference=reference,
         controller=ControllerConfig(kind, params, model), cases=cases, raw=doc, actuator=actuator,
-        faults=parse_faults(doc.get("fault"), "fault"))
+        faults=faults)
 
 
 def load_scenario(name_or_path: str, overrides: list[str] | None = None) -> Scenario:

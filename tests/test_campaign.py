@@ -88,7 +88,18 @@ def test_a_violated_expectation_exits_1_and_says_which(tmp_path: Path, capsys: p
      "case[1].expect.plant_fault_within_ms must be a number of ms >= 0 or [min, max]"),
     (('bit_identical = true', 'bit_identical = 1'), "case[0].expect.bit_identical must be true or false"),
     (('completed = true, final', 'completd = true, final'), "unknown key case[1].expect.completd"),
-    (('bus = "none"', 'bus = "none"\nactuator = "cia402"'), "case[1].actuator 'cia402' is not available"),
+    (('bus = "none"', 'bus = "none"\nactuator = "stepper"'),
+     "case[1].actuator must be one of bench, cia402, odrive, moteus, got 'stepper'"),
+    (('name = "crc"', 'name = "crc"\nactuator = "odrive"'), "case[0].fault[0].kind corrupt acts on a frame "
+     "of the bench protocol (SENSOR); actuator.kind 'odrive' speaks its own protocol"),
+    (('bus = "none"', 'bus = "none"\nactuator = ["moteus", "moteus"]'),
+     "case[1].actuator must be a kind or a list of distinct kinds"),
+    (('bus = "none"', 'bus = "socketcan:vcan0"\nmode = "realtime"\nactuator = ["bench", "moteus"]'),
+     "case[1] (moteus).actuator 'moteus': real-time campaign cases run on the bench actuator only"),
+    (('bus = "none"\nfault = [{ kind = "sign_flip", start_sample = 100 }]\nexpect = { completed = true',
+      'bus = "virtual"\nactuator = "cia402"\nfault = [{ kind = "sign_flip", start_sample = 100 }]\n'
+      'expect = { force_zero_after_ms = 50, completed = true'),
+     "case[1].expect.force_zero_after_ms is observed on the bench actuator only"),
     (('start_sample = 100 }]\nexpect = { completed = true, final',
       'start_sample = 100 }, { kind = "drop", target = "SENSOR" }]\nexpect = { completed = true, final'),
      "case[1].fault[1].kind drop needs a bus"),
@@ -102,3 +113,41 @@ def test_bad_campaign_files_exit_2_naming_the_field(tmp_path: Path, capsys: pyte
     err = capsys.readouterr().err
     assert rc == 2 and message in err, err
     assert not (tmp_path / "o").exists()     # nothing ran
+
+
+def test_plant_faults_on_every_actuator_kind_over_its_own_protocol(tmp_path: Path) -> None:
+    """A case whose actuator is a list runs once per kind, both nodes on the virtual bus in the
+    kind's protocol; the encoder giving no value once: no measurement, the controller times out
+    (CiA 402's emulator used to crash on it), nothing non-finite or clamped on the bus."""
+    f = tmp_path / "act.toml"
+    f.write_text("""
+name = "act"
+[defaults]
+duration_s = 0.4
+bus = "virtual"
+actuator = ["bench", "cia402", "odrive", "moteus"]
+[[case]]
+name = "nan"
+sensor_timeout_ms = 300
+fault = [{ kind = "sensor_nan", start_sample = 200, count = 1 }]
+expect = { completed = false, invalid_samples = 1, values_clamped = 0, controller_fault = "SENSOR_TIMEOUT" }
+[[case]]
+name = "offset"
+fault = [{ kind = "sensor_offset", start_sample = 200, value = 0.02 }]
+expect = { completed = true, ise_ratio_min = 1.001 }
+""")
+    camp = load_campaign(str(f))
+    assert [c.name for c in camp.cases] == [f"{n}-{k}" for n in ("nan", "offset")
+                                            for k in ("bench", "cia402", "odrive", "moteus")]
+    rc = main(["campaign", str(f), "--out", str(tmp_path / "o"), "--jobs", "2", "--quiet"])
+    doc = json.loads((tmp_path / "o" / "results.json").read_text())
+    failed = [(c["name"], c["error"], [ch for ch in c["checks"] if not ch["passed"]])
+              for c in doc["cases"] if not c["passed"]]
+    assert rc == 0 and not failed, failed
+    by = {c["name"]: c for c in doc["cases"]}
+    assert {by[f"offset-{k}"]["actuator"] for k in ("bench", "cia402", "odrive", "moteus")} == \
+        {"bench", "cia402", "odrive", "moteus"}
+    # each kind's reference is its own fault-free run: the ISE ratios differ by protocol scaling
+    refs = {by[f"offset-{k}"]["evidence"]["ise_fault_free"] for k in ("bench", "cia402", "odrive", "moteus")}
+    assert len(refs) >= 3, refs
+    assert by["nan-moteus"]["evidence"]["controller"]["rejected"] == {"IMPLAUSIBLE": 1}

@@ -124,6 +124,19 @@ def test_scenario_fault_table_is_validated_before_anything_runs() -> None:
     assert scenario_from_document(doc).faults[0].kind is FaultKind.SENSOR_OFFSET
 
 
+@pytest.mark.parametrize("kind", ["cia402", "odrive", "moteus"])
+def test_bus_faults_are_refused_on_an_actuator_that_does_not_carry_the_bench_frames(kind: str) -> None:
+    doc = read_document("part-a")
+    doc["actuator"] = {"kind": kind}
+    doc["fault"] = [{"kind": "sensor_offset", "start_sample": 10, "value": 0.01},
+                    {"kind": "corrupt", "target": "COMMAND", "start_sample": 10}]
+    with pytest.raises(ConfigError, match=rf"fault\[1\]\.kind corrupt acts on a frame of the bench protocol "
+                                          rf"\(COMMAND\); actuator.kind '{kind}' speaks its own protocol"):
+        scenario_from_document(doc)
+    doc["fault"] = doc["fault"][:1]           # a plant fault acts through the emulation: any kind
+    assert scenario_from_document(doc).faults[0].kind is FaultKind.SENSOR_OFFSET
+
+
 def test_run_case_refuses_bus_faults_with_a_clear_error() -> None:
     doc = read_document("part-a")
     doc["fault"] = [{"kind": "drop", "target": "SENSOR", "count": 1}]

@@ -292,3 +292,17 @@ def plant_faults(faults: tuple[FaultSpec, ...], period_s: float, seed: int = 0) 
         out.append(PlantFault(PlantFaultKind(f.kind.value), start, end, f.value, f.target,
                               seed * 1000 + i))
     return tuple(out)
+
+
+def check_faults_fit(faults: tuple[FaultSpec, ...] | list[FaultSpec], actuator: Any, key: str = "fault") -> None:
+    """ConfigError (before anything runs) for a bus fault on an actuator that does not speak the
+    bench protocol: bus faults name the bench's frames (SENSOR, COMMAND, ...), which a CiA 402,
+    ODrive or moteus bus never carries, so the fault would silently never fire."""
+    kind = str(getattr(actuator, "value", actuator))
+    if kind == "bench":
+        return
+    for i, f in enumerate(faults):
+        if f.kind in BUS_KINDS:
+            raise ConfigError(f"{key}[{i}].kind {f.kind.value} acts on a frame of the bench protocol "
+                              f"({f.target}); actuator.kind {kind!r} speaks its own protocol, where "
+                              "this build injects plant faults (and, in real time, process faults) only")

@@ -7,7 +7,9 @@ A campaign file (TOML) has ``name``, ``description``, ``seed``, a ``[defaults]``
     mode       lockstep | realtime                      duration_s run length (default: 2 s)
     bus        none (in-process, plant faults only) | virtual (python-can, two threads);
                realtime: socketcan:CHANNEL (hil emulate + hil control, two processes)
-    actuator   bench (the only kind in this build)      set        --set overrides (list)
+    actuator   bench | cia402 | odrive | moteus         set        --set overrides (list)
+               (default: the scenario's [actuator]; other than bench: lockstep, plant faults);
+               a list runs the case once per kind, named NAME-KIND
     watchdog_ms, sensor_timeout_ms, resend_ms           the nodes' timeouts (lockstep: wall time;
                                                         default 30000, 30000, 50: a loaded machine
                                                         must not trip them, they do not change
@@ -31,13 +33,11 @@ from __future__ import annotations
 import math
 import multiprocessing
 import os
-import threading
 import time
 import tomllib
-import uuid
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -45,13 +45,15 @@ from typing import Any
 import numpy as np
 
 from hil.config import apply_overrides, read_document, scenario_from_document
+from hil.drives import KINDS
 from hil.errors import ConfigError
-from hil.faults.spec import BUS_KINDS, PROCESS_KINDS, FaultKind, FaultSpec, parse_faults, plant_faults
+from hil.faults.spec import (BUS_KINDS, PROCESS_KINDS, FaultKind, FaultSpec, check_faults_fit,
+                             parse_faults, plant_faults)
 
 MODES = ("lockstep", "realtime")
 LOCKSTEP_TIMEOUT_MS = 30000.0  # default watchdog and sensor timeout of lockstep cases (wall time)
 NEEDS_REFERENCE = {"bit_identical", "ise_ratio_max", "ise_ratio_min"}   # compare with fault-free
-ACTUATORS = ("bench",)
+ACTUATORS = KINDS           # hil.drives: bench, cia402, odrive, moteus
 CASE_KEYS = {"name", "description", "scenario", "case", "mode", "bus", "actuator", "duration_s",
              "set", "watchdog_ms", "sensor_timeout_ms", "resend_ms", "peer_timeout_ms", "fault",
              "expect"}
@@ -114,7 +116,7 @@ class CaseSpec:
     seed: int
 
     def reference_key(self) -> tuple[Any, ...]:
-        return (self.scenario, self.case, self.mode, self.bus, self.duration_s, self.overrides,
+        return (self.scenario, self.case, self.mode, self.bus, self.actuator, self.duration_s, self.overrides,
                 self.watchdog_ms, self.sensor_timeout_ms, self.resend_ms, self.peer_timeout_ms)
 
 
@@ -134,8 +136,25 @@ def _positive(value: Any, key: str) -> float:
     return float(value)
 
 
-def _parse_case(raw: dict[str, Any], defaults: dict[str, Any], i: int, seed: int) -> CaseSpec:
-    key = f"case[{i}]"
+def _per_actuator(raw_cases: list[Any], defaults: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """(key, case) pairs: a case whose ``actuator`` is a list runs once per kind in it, named
+    NAME-KIND (key "case[i] (KIND)")."""
+    out: list[tuple[str, dict[str, Any]]] = []
+    for i, raw in enumerate(raw_cases):
+        raw = raw if isinstance(raw, dict) else {"name": raw}
+        kinds = raw.get("actuator", defaults.get("actuator"))
+        if not isinstance(kinds, list):
+            out.append((f"case[{i}]", raw))
+            continue
+        if not kinds or not all(isinstance(k, str) for k in kinds) or len(set(kinds)) < len(kinds):
+            raise ConfigError(f"case[{i}].actuator must be a kind or a list of distinct kinds "
+                              f"({', '.join(ACTUATORS)}), got {kinds!r}")
+        out += [(f"case[{i}] ({k})", {**raw, "actuator": k, "name": f"{raw.get('name')}-{k}"})
+                for k in kinds]
+    return out
+
+
+def _parse_case(raw: dict[str, Any], defaults: dict[str, Any], i: int, seed: int, key: str) -> CaseSpec:
     doc = {**defaults, **raw}
     unknown = sorted(set(doc) - CASE_KEYS)
     if unknown:
@@ -149,10 +168,9 @@ def _parse_case(raw: dict[str, Any], defaults: dict[str, Any], i: int, seed: int
     bus = doc.get("bus", "none")
     if not isinstance(bus, str) or not bus:
         raise ConfigError(f"{key}.bus must be none, virtual or INTERFACE:CHANNEL, got {bus!r}")
-    actuator = doc.get("actuator", "bench")
-    if actuator not in ACTUATORS:
-        raise ConfigError(f"{key}.actuator {actuator!r} is not available in this build "
-                          f"(actuator kinds: {', '.join(ACTUATORS)})")
+    actuator = doc.get("actuator", "")          # "": the scenario's own [actuator]
+    if actuator not in ("", *ACTUATORS):
+        raise ConfigError(f"{key}.actuator must be one of {', '.join(ACTUATORS)}, got {actuator!r}")
     scen = doc.get("scenario", "part-a")
     if not isinstance(scen, str):
         raise ConfigError(f"{key}.scenario must be a string, got {scen!r}")
@@ -264,6 +282,20 @@ def _check_runnable(c: CaseSpec, key: str) -> None:
             raise ConfigError(f"{key}.expect.{k} needs the CAN nodes: set {key}.bus = 'virtual'")
 
 
+def _check_actuator(c: CaseSpec, key: str) -> None:
+    """What the bench can run on an actuator other than its own."""
+    if c.actuator == "bench":
+        return
+    if c.mode == "realtime":
+        raise ConfigError(f"{key}.actuator {c.actuator!r}: real-time campaign cases run on the bench "
+                          "actuator only in this build (the runner's monitor takes t = 0 from the "
+                          "bench's first COMMAND frame); run this case in lockstep")
+    check_faults_fit(c.faults, c.actuator, f"{key}.fault")
+    if "force_zero_after_ms" in c.expect:
+        raise ConfigError(f"{key}.expect.force_zero_after_ms is observed on the bench actuator only "
+                          f"(its plant records when its safe-state ramp began), not on {c.actuator!r}")
+
+
 def load_campaign(name_or_path: str) -> Campaign:
     """A shipped campaign by name (hil/campaigns/NAME.toml) or a TOML file; ConfigError on any
     bad key or value, naming it."""
@@ -292,14 +324,17 @@ def load_campaign(name_or_path: str) -> Campaign:
     raw_cases = doc.get("case", [])
     if not isinstance(raw_cases, list) or not raw_cases:
         raise ConfigError("case must be a non-empty list of [[case]] tables")
-    cases = tuple(_parse_case(c if isinstance(c, dict) else {"name": c}, defaults, i, seed)
-                  for i, c in enumerate(raw_cases))
+    pairs = _per_actuator(raw_cases, defaults)
+    cases = tuple(_parse_case(c, defaults, i, seed, key) for i, (key, c) in enumerate(pairs))
     names = [c.name for c in cases]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise ConfigError(f"case names must be unique, {dup[0]!r} repeats")
-    for c in cases:
-        scenario_of(c)   # every scenario loads and every case index exists, before anything runs
+    # every scenario loads and every case index exists, before anything runs; a case without
+    # an actuator runs the scenario's own
+    cases = tuple(replace(c, actuator=scenario_of(c).actuator.kind.value) for c in cases)
+    for (key, _), c in zip(pairs, cases):
+        _check_actuator(c, key)
     return Campaign(str(doc.get("name", Path(where).stem)), str(doc.get("description", "")), seed,
                     cases, where)
 
@@ -307,13 +342,14 @@ def load_campaign(name_or_path: str) -> Campaign:
 def scenario_of(c: CaseSpec, with_faults: bool = True) -> Any:
     doc = apply_overrides(read_document(c.scenario), list(c.overrides))
     doc["duration_s"] = c.duration_s
+    if c.actuator:
+        doc["actuator"] = {**doc.get("actuator", {}), "kind": c.actuator}
     doc.pop("fault", None)
     sc = scenario_from_document(doc)
     if c.case >= len(sc.cases):
         raise ConfigError(f"case {c.name}: scenario {c.scenario} has {len(sc.cases)} cases, "
                           f"got case = {c.case}")
     if with_faults:
-        from dataclasses import replace
         sc = replace(sc, faults=c.faults, raw={**sc.raw, "fault": [_fault_doc(f) for f in c.faults]})
     return sc
 
@@ -423,100 +459,42 @@ def _run_inprocess(c: CaseSpec, sc: Any, log: str | None) -> Observed:
 
 
 def _run_virtual(c: CaseSpec, sc: Any, log: str | None) -> Observed:
-    """Lockstep over python-can's virtual bus: the emulator node in a thread, the controller
-    node here, each handed a FaultyTransport."""
+    """Lockstep over python-can's virtual bus, any actuator kind (hil.virtual_pair): the
+    emulator node in a thread, the controller node here, the bus faults on the plant's side."""
     from controller.model_file import load_model
     from hil.config import make_controller
-    from hil.faults.bus import FaultyTransport
-    from hil.drives import SafetyParams, controller_drive
-    from hil.nodes import controller as cn
-    from hil.nodes import plant as pn
-    from hil.nodes.common import RunMode
-    from hil.signals import StopFlag
-    from hil.transport import BusSpec, open_bus
-    from plant_emulator.emulation import Emulation
+    from hil.virtual_pair import PairParams, run_virtual_pair
 
     model = load_model(sc.controller.model)
     controller = make_controller(sc, model)
-    period_ns = round(sc.period_s * 1e9)
     n = sc.steps
-    x0 = sc.cases[c.case].x0
     rec = _recorder(sc, c, controller, model, log, "campaign")
-    channel = f"campaign-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    spec = BusSpec("virtual", channel)
-    bus_faults = [f for f in sc.faults if f.kind in BUS_KINDS]
-    plant_bus = FaultyTransport(open_bus(spec, rcvbuf_bytes=None), bus_faults, lockstep=True,
-                                period_ns=period_ns, seed=c.seed, on_event=_events(rec, "bus"),
-                                node="plant")
-    ctl_bus = FaultyTransport(open_bus(spec, rcvbuf_bytes=None), [], lockstep=True,
-                              period_ns=period_ns, seed=c.seed, on_event=_events(rec, "bus"),
-                              node="controller")
     ms = 1_000_000
-    safety = SafetyParams(round((c.watchdog_ms or LOCKSTEP_TIMEOUT_MS) * ms))
-    eparams = pn.EmulatorParams(RunMode.LOCKSTEP, period_ns, n, safety,
-                                resend_ns=round((c.resend_ms or 50) * ms),
-                                start_timeout_ns=30_000 * ms, actuator=sc.actuator)
-    cparams = cn.ControllerParams(RunMode.LOCKSTEP, sc.period_s, n,
-                                  round((c.sensor_timeout_ms or LOCKSTEP_TIMEOUT_MS) * ms))
-    emulation = Emulation(sc.plant, sc.sensor, sc.period_s, plant_faults(sc.faults, sc.period_s, c.seed),
-                          _events(rec, "plant"))
-    stop = StopFlag()
-    out: dict[str, Any] = {}
-
-    def emulator() -> None:
-        try:
-            out["e"] = pn.run_lockstep(plant_bus, emulation, (x0[0], x0[1]), eparams, stop=stop)
-        except BaseException as exc:  # reported below, never lost in the thread
-            out["error"] = exc
-
-    th = threading.Thread(target=emulator, name=f"emulator-{c.name}", daemon=True)
-    th.start()
+    params = PairParams(n, round((c.watchdog_ms or LOCKSTEP_TIMEOUT_MS) * ms),
+                        round((c.sensor_timeout_ms or LOCKSTEP_TIMEOUT_MS) * ms),
+                        round((c.resend_ms or 50) * ms), c.seed)
     try:
-        crun = cn.run_lockstep(ctl_bus, controller, cparams,
-                               sink=None if rec is None else rec.cycle,
-                               frames=None if rec is None else rec.frame,
-                               drive=controller_drive(sc.actuator, sc.period_s, cparams.max_gap_samples))
-        # a controller that completed leaves a plant that completes at once; one that stopped
-        # early leaves a plant waiting for commands that will not come: stop it
-        th.join(30.0 if crun.reason.startswith("completed") else 0.5)
-        stop.set("the controller finished")
-        th.join(10.0)
+        crun, plant = run_virtual_pair(sc, c.case, controller, params,
+                                       sink=None if rec is None else rec.cycle,
+                                       frames=None if rec is None else rec.frame,
+                                       on_bus_event=_events(rec, "bus"), on_plant_event=_events(rec, "plant"))
     finally:
-        stop.set("campaign case finished")
-        th.join(10.0)
-        ctl_bus.close()
-        plant_bus.close()
         if rec is not None:
             rec.close()
-    if "error" in out:
-        raise out["error"]
-    erun = out["e"]
-    node = erun.node
     cnode = crun.node
     assert cnode is not None
-    t = np.asarray(erun.t_s)
+    t = plant.t_s
     yd = np.array([sc.reference.derivatives(float(tk), 0)[0] for tk in t]) if len(t) else np.zeros(0)
-    x1 = np.asarray(erun.x1)
-    latched = _latched_sample(erun, period_ns)
     return Observed(
-        c.name, False, 0.0, erun.samples >= n and len(crun.u) >= n, f"plant: {erun.reason}; "
-        f"controller: {crun.reason}", erun.samples, x1, x1 - yd, np.asarray(crun.u, dtype=float),
-        np.asarray(erun.u, dtype=float), sc.period_s,
-        plant_state=node.state.name, plant_fault=node.fault.name,
+        c.name, False, 0.0, plant.samples >= n and len(crun.u) >= n, f"plant: {plant.reason}; "
+        f"controller: {crun.reason}", plant.samples, plant.x1, plant.x1 - yd,
+        np.asarray(crun.u, dtype=float), plant.u, sc.period_s,
+        plant_state=plant.state, plant_fault=plant.fault,
         controller_state=cnode.state.name, controller_fault=cnode.fault.name,
-        watchdog_trips=node.watchdog_trips, latched_at_sample=latched,
-        rejected_plant=dict(node.rejects), rejected_controller=dict(cnode.rejects),
-        clamped=sum(node.clamped.values()) + sum(cnode.clamped.values()),
-        invalid_samples=getattr(erun, "invalid_samples", 0),
-        affected=plant_bus.summary() + ctl_bus.summary(), log=log or "")
-
-
-def _latched_sample(erun: Any, period_ns: int) -> int | None:
-    """The first sample after which the plant's applied force followed the safe-state ramp."""
-    node = erun.node
-    if node.state.name not in ("SAFE_STOP", "FAULT"):
-        return None
-    return node.ramp_start_ns // period_ns
+        watchdog_trips=plant.watchdog_trips, latched_at_sample=plant.latched_at_sample,
+        rejected_plant=plant.rejected, rejected_controller=dict(cnode.rejects),
+        clamped=plant.clamped + sum(cnode.clamped.values()),
+        invalid_samples=plant.invalid_samples, affected=plant.affected, log=log or "")
 
 
 # ------------------------------------------------------------------------------- checks

@@ -488,6 +488,8 @@ class EmulatedAxis:
         self.strict_sync = False        # lockstep: a SYNC advances only with the next counter
         self.syncs = 0
         self.rx_ns = 0
+        self.invalid_samples = 0        # samples the sensor gave no value for: no encoder TPDO
+        self.valid = True               # the current sample has a value
         for node in (self.drive, self.encoder):
             for base in P.RPDO_BASE:
                 self.network.subscribe(base + node.node_id, self._on_rpdo)
@@ -539,7 +541,7 @@ class EmulatedAxis:
         self.drive.sample_counter = self.encoder.sample_counter = counter or 0
         self.syncs += 1
         self.advance()
-        frames = self.drive.tpdo_frames() + self.encoder.tpdo_frames()
+        frames = self.drive.tpdo_frames() + (self.encoder.tpdo_frames() if self.valid else [])
         self.last_frames = frames
         for frame in frames:
             self.send(*frame)
@@ -564,7 +566,11 @@ class EmulatedAxis:
             drive.on_sync(0, first=True)
         self.k += 1
         self.ps, y = self.emulation.sample(self.ps)
-        self.encoder.counts = angle_to_counts(y, self.encoder.units_per_rev)
+        self.valid = math.isfinite(y)
+        if self.valid:                  # a sensor that gave no value sends nothing
+            self.encoder.counts = angle_to_counts(y, self.encoder.units_per_rev)
+        else:
+            self.invalid_samples += 1
         self.y = y
 
     def free_run(self) -> None:

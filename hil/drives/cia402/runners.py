@@ -75,7 +75,7 @@ class AxisRun:
             consumer_ns = dr.consumer_time_ns()
             d.update({
                 "samples": len(a.trace.u), "syncs": a.syncs, "sync_repeats": a.sync_repeats,
-                "syncs_out_of_order": a.sync_out_of_order,
+                "syncs_out_of_order": a.sync_out_of_order, "invalid_samples": a.invalid_samples,
                 "drive_state": dr.state.name, "statusword": f"0x{dr.statusword:04X}",
                 "error_code": f"0x{dr.error_code:04X}", "transitions": dr.transitions,
                 "nmt": {"drive": dr.node.nmt.state, "encoder": a.encoder.node.nmt.state},

@@ -22,6 +22,8 @@ stop command after ``steps`` samples (or 2 s after them) (0).
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,11 +78,13 @@ class ServoRun:
     trace: Trace = field(default_factory=Trace)
     transport: dict[str, Any] = field(default_factory=dict)
     skipped_ticks: int = 0          # realtime: plant periods skipped after an overrun
+    invalid_samples: int = 0        # samples the sensor gave no value for (replied as NaN, as
+                                    # moteus reports a register it has no value for)
 
     def summary(self) -> dict[str, Any]:
         d: dict[str, Any] = {"node": "emulator", "actuator": "moteus", "bus": self.bus,
                              "reason": self.reason, "samples": len(self.trace.u),
-                             "skipped_ticks": self.skipped_ticks,
+                             "skipped_ticks": self.skipped_ticks, "invalid_samples": self.invalid_samples,
                              "transport": self.transport}
         s = self.servo
         if s is not None:
@@ -148,6 +152,8 @@ def run_servo(transport: FrameTransport, emulation: Emulation, x0: tuple[float, 
         k += 1
         ps, meas = emulation.sample(ps)
         servo.angle_rad = meas
+        if not math.isfinite(meas):
+            run.invalid_samples += 1
         if k == params.fault_at_sample and servo.mode is Mode.POSITION:
             servo.trip_fault(FAULT_DRIVER)      # sample k already reports it
         return bool(np.isfinite(ps.x).all())
