@@ -159,6 +159,25 @@ def test_local_pool_rows_equal_serial_rows(tmp_path):
     assert no_wall(local.rows) == no_wall(serial.rows)
 
 
+def test_bus_runs_give_the_rows_of_the_in_process_runs_on_every_actuator(tmp_path):
+    """bus = "virtual": both CAN nodes of each actuator kind over python-can, one point each;
+    lockstep over a bus is bit-identical to the in-process run, so the rows are too (the point
+    ids differ: a grown sweep never mixes the two)."""
+    axes = {"actuator.kind": {"values": ["bench", "cia402", "odrive", "moteus"]},
+            "x0[0]": {"values": [0.3, 1.4]}}
+    inproc = run_sweep(parse_spec(spec_doc(**axes)), tmp_path / "n", SerialExecutor(), show_progress=False)
+    bus = run_sweep(parse_spec({**spec_doc(**axes), "bus": "virtual"}), tmp_path / "v", SerialExecutor(),
+                    show_progress=False)
+    assert len(bus.rows) == 8 and {r["status"] for r in bus.rows} >= {"stable"}
+
+    def rows(r):
+        return [{k: v for k, v in x.items() if k not in ("wall_s", "point_id")} for x in r.rows]
+    assert rows(bus) == rows(inproc)
+    assert not {r["point_id"] for r in bus.rows} & {r["point_id"] for r in inproc.rows}
+    with pytest.raises(ConfigError, match="bus must be one of none, virtual, got 'vcan0'"):
+        parse_spec({**spec_doc(), "bus": "vcan0"})
+
+
 @pytest.mark.slow
 def test_ray_local_rows_equal_local_pool_rows_bit_for_bit(tmp_path):
     pytest.importorskip("ray")

@@ -23,7 +23,9 @@ A sweep spec (TOML) names a scenario, fixed --set items and axes over any key th
 swept comes from the case.  Listed axes form a full grid (the first varies slowest); the
 sampled axes (all `lhs` or all `random`) share `samples` points drawn jointly, the same
 for every grid point.  Every point is one `hil sim` run of one case: its --set items are
-stored in its row, so any row can be re-run by hand.
+stored in its row, so any row can be re-run by hand.  ``bus = "virtual"`` runs each point with
+both CAN nodes of the scenario's actuator over python-can's virtual bus instead
+(hil.virtual_pair; bench: the same rows, bit for bit, as in process).
 
 run_point() is pure in what it returns (wall_s aside): the same point gives the same row
 on any executor.  Rows land in DIR/parts/ as they finish (readable after a crash); a sweep
@@ -52,7 +54,8 @@ from hil.config import load_scenario, make_controller, scenario_names
 from hil.errors import ConfigError, HilError
 from hil.studies.executors import Executor
 
-SPEC_KEYS = {"name", "description", "scenario", "set", "cases", "samples", "seed", "axes"}
+SPEC_KEYS = {"name", "description", "scenario", "set", "cases", "samples", "seed", "axes", "bus"}
+BUSES = ("none", "virtual")   # none: in-process lockstep; virtual: both CAN nodes over python-can
 AXIS_KINDS = ("values", "grid", "random", "lhs", "levels")
 X0_KEYS = ("x0", "x0[0]", "x0[1]")
 METRICS = ("ise_10s", "iae_10s", "ise_20s", "iae_20s", "max_abs_u", "settling_time_s", "overshoot_rad",
@@ -96,6 +99,7 @@ class SweepSpec:
     samples: int
     seed: int
     doc: dict[str, Any] = field(default_factory=dict, compare=False)
+    bus: str = "none"
 
     def __post_init__(self) -> None:
         if not self.axes:
@@ -194,12 +198,16 @@ def parse_spec(doc: dict[str, Any], base_dir: Path | None = None) -> SweepSpec:
     for k, v in (("samples", samples), ("seed", seed)):
         if isinstance(v, bool) or not isinstance(v, int) or v < 0:
             raise ConfigError(f"{k} must be an integer >= 0, got {v!r}")
+    bus = doc.get("bus", "none")
+    if bus not in BUSES:
+        raise ConfigError(f"bus must be one of {', '.join(BUSES)}, got {bus!r}")
     name = doc.get("name", "sweep")
     if not isinstance(name, str) or not name or "/" in name:
         raise ConfigError(f"name must be a non-empty string without '/', got {name!r}")
     return SweepSpec(name=name, description=str(doc.get("description", "")), scenario=scenario,
                      sets=tuple(sets), cases=None if cases is None else tuple(cases),
-                     axes=tuple(_axis(k, t) for k, t in axes.items()), samples=samples, seed=seed, doc=doc)
+                     axes=tuple(_axis(k, t) for k, t in axes.items()), samples=samples, seed=seed, doc=doc,
+                     bus=bus)
 
 
 def sweep_names() -> list[str]:
@@ -251,6 +259,7 @@ class PointTask:
     scenario: str
     sets: tuple[str, ...]
     settings: tuple[tuple[str, Any], ...]
+    bus: str = "none"
 
 
 def _samples(spec: SweepSpec) -> list[dict[str, float]]:
@@ -322,8 +331,9 @@ def make_points(spec: SweepSpec) -> list[PointTask]:
                 if x0 != [float(case.x0[0]), float(case.x0[1])]:
                     settings["case"] = f"x0=[{x0[0]:.6g}, {x0[1]:.6g}]"
                 sets = point_sets(spec.sets, settings, settings["case"], (x0[0], x0[1]), spec.axes)
-                pid = hashlib.sha256(json.dumps([ROW_VERSION, spec.scenario, sets]).encode()).hexdigest()[:16]
-                tasks.append(PointTask(len(tasks), pid, spec.scenario, sets, tuple(settings.items())))
+                key = [ROW_VERSION, spec.scenario, sets] + ([spec.bus] if spec.bus != "none" else [])
+                pid = hashlib.sha256(json.dumps(key).encode()).hexdigest()[:16]
+                tasks.append(PointTask(len(tasks), pid, spec.scenario, sets, tuple(settings.items()), spec.bus))
     ids = [t.point_id for t in tasks]
     if len(set(ids)) != len(ids):
         dup = next(i for i in ids if ids.count(i) > 1)
@@ -335,7 +345,6 @@ def run_point(task: PointTask) -> dict[str, Any]:
     """One point's row: its settings, the metrics and status of `hil sim --json`
     (hil.metrics.run_status) with its detail, the error of a fault, and the wall time.  Any failure of the
     run is recorded in the row (status fault), never raised."""
-    from hil.lockstep import run_case
     from hil.metrics import run_status
 
     t0 = time.perf_counter()
@@ -343,14 +352,12 @@ def run_point(task: PointTask) -> dict[str, Any]:
     row.update({m: None for m in METRICS})
     try:
         sc = load_scenario(task.scenario, list(task.sets))
-        run = run_case(sc, sc.cases[0], make_controller(sc))
-        m = run.metrics
-        d = run.diagnostics
-        verdict = run_status(run.error, np.fromiter((x.u_n for x in d), float, len(d)),
+        m, x1, e, d = (_on_virtual_bus if task.bus == "virtual" else _in_process)(sc)
+        verdict = run_status(e, np.fromiter((x.u_n for x in d), float, len(d)),
                              np.fromiter((x.status for x in d), np.int64, len(d)))
         row.update(ise_10s=m.ise_10s, iae_10s=m.iae_10s, ise_20s=m.ise_20s, iae_20s=m.iae_20s,
                    max_abs_u=m.max_abs_u, settling_time_s=m.settling_time_s, overshoot_rad=m.overshoot_rad,
-                   max_abs_x1_rad=float(np.max(np.abs(run.x[:, 0]))))
+                   max_abs_x1_rad=float(np.max(np.abs(x1))))
         row.update(status=verdict.status.value, status_detail=verdict.detail or None,
                    kind=sc.controller.kind)
     except Exception as exc:      # one point's failure is its row, never the sweep's end
@@ -358,6 +365,35 @@ def run_point(task: PointTask) -> dict[str, Any]:
     row["sets"] = json.dumps(list(task.sets))
     row["wall_s"] = time.perf_counter() - t0
     return row
+
+
+def _in_process(sc: Any) -> tuple[Any, np.ndarray, np.ndarray, list[Any]]:
+    """(metrics, x1, tracking error, diagnostics) of the in-process lockstep run (hil sim)."""
+    from hil.lockstep import run_case
+
+    run = run_case(sc, sc.cases[0], make_controller(sc))
+    return run.metrics, run.x[:, 0], run.error, run.diagnostics
+
+
+def _on_virtual_bus(sc: Any) -> tuple[Any, np.ndarray, np.ndarray, list[Any]]:
+    """The same from both CAN nodes of the scenario's actuator over the virtual bus
+    (hil.virtual_pair): the plant's true x1 and applied force, the controller's cycles. A run
+    the nodes stopped early is measured over the samples it has."""
+    from hil.metrics import case_metrics
+    from hil.virtual_pair import PairParams, run_virtual_pair
+
+    diags: list[Any] = []
+    _, plant = run_virtual_pair(sc, 0, make_controller(sc), PairParams(sc.steps),
+                                sink=lambda r: diags.append(r.diag))
+    n = min(plant.samples, len(diags))
+    if n == 0:
+        raise HilError(f"the nodes ran no sample: plant {plant.reason}")
+    yd = np.array([x.yd[0] for x in diags[:n]])
+    u = plant.u[:n]
+    lim = sc.plant.force_limit_n
+    applied = u if lim is None else np.clip(u, -lim, lim)
+    e = plant.x1[:n] - yd
+    return case_metrics(plant.t_s[:n], e, applied, sc.period_s), plant.x1[:n], e, diags[:n]
 
 
 # ---------------------------------------------------------------- results on disk
@@ -567,7 +603,7 @@ def summarise(spec: SweepSpec, rows: Sequence[dict[str, Any]], ran: int, reused:
                          "ise_10s_median_stable": float(np.median(ise)) if ise else None,
                          "ise_10s_max_stable": max(ise) if ise else None}
     run_walls = [r["wall_s"] for r in rows if r["wall_s"] is not None]
-    return {"name": spec.name, "scenario": spec.scenario, "digest": spec.digest,
+    return {"name": spec.name, "scenario": spec.scenario, "bus": spec.bus, "digest": spec.digest,
             "axes": [{"key": a.key, "kind": a.kind, "count": len(a.values) or spec.samples} for a in spec.axes],
             "points": len(rows), "ran": ran, "reused": reused,
             "status": dict(sorted(Counter(r["status"] for r in rows).items())),
