@@ -26,7 +26,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -48,44 +47,19 @@ def _goal(name: str, value: float, limit: float, what: str) -> None:
 # ------------------------------------------------------------------------------ in process
 
 def _lockstep_wall(kind: str, steps: int) -> float:
+    """Wall time of one lockstep Part A run of ``steps`` cycles on actuator ``kind``, both nodes
+    over python-can's virtual bus in two threads (hil.virtual_pair; the ODrive and moteus
+    benches use it too)."""
     from hil.config import load_scenario, make_controller
-    from hil.drives import SafetyParams, cia402_params, controller_drive
-    from hil.drives.cia402.runners import AxisParams, run_axis
-    from hil.nodes import controller as cn
-    from hil.nodes import plant as pn
-    from hil.nodes.common import RunMode
-    from hil.signals import StopFlag
-    from hil.transport import BusSpec, open_bus
-    from plant_emulator.emulation import Emulation
+    from hil.virtual_pair import PairParams, run_virtual_pair
 
     sc = load_scenario("part-a", [f"actuator.kind={kind!r}"])
-    period_ns = round(sc.period_s * 1e9)
-    x0 = (sc.cases[0].x0[0], sc.cases[0].x0[1])
-    ch = f"bench-cia402-{os.getpid()}-{time.monotonic_ns()}"
-    eb, cb = open_bus(BusSpec("virtual", ch)), open_bus(BusSpec("virtual", ch))
-    stop = StopFlag()
-    emu = Emulation(sc.plant, sc.sensor, sc.period_s)
-    if kind == "cia402":
-        target: Any = lambda: run_axis(eb, emu, x0, cia402_params(sc.actuator),  # noqa: E731
-                                       AxisParams(period_ns, lockstep=True), stop=stop)
-    else:
-        ep = pn.EmulatorParams(RunMode.LOCKSTEP, period_ns, steps, SafetyParams(TIMEOUT_NS))
-        target = lambda: pn.run_lockstep(eb, emu, x0, ep, stop=stop)  # noqa: E731
-    th = threading.Thread(target=target)
     controller = make_controller(sc)
-    drive = controller_drive(sc.actuator, sc.period_s, 100, sensor=sc.sensor, lockstep=True,
-                             heartbeat_timeout_ms=TIMEOUT_NS // 1_000_000)
     t0 = time.perf_counter()
-    th.start()
-    run = cn.run_lockstep(cb, controller, cn.ControllerParams(
-        RunMode.LOCKSTEP, sc.period_s, steps, TIMEOUT_NS), drive=drive)
+    run, plant = run_virtual_pair(sc, 0, controller, PairParams(steps, TIMEOUT_NS, TIMEOUT_NS))
     wall = time.perf_counter() - t0
-    stop.set("end")
-    th.join()
-    eb.close()
-    cb.close()
     if run.exit_code or len(run.u) != steps:
-        raise SystemExit(f"{kind} lockstep run failed: {run.reason}")
+        raise SystemExit(f"{kind} lockstep run failed: {run.reason}; plant: {plant.reason}")
     return wall
 
 

@@ -28,7 +28,6 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -40,44 +39,6 @@ import bench_cia402 as shared  # noqa: E402  (the bench profile's runs, _goal, m
 
 GOALS = {"lockstep_ratio": 2.0, "overrun_fraction": 0.01}
 TIMEOUT_NS = shared.TIMEOUT_NS
-
-
-def _moteus_lockstep_wall(steps: int) -> float:
-    from hil.config import load_scenario, make_controller
-    from hil.drives import controller_drive
-    from hil.drives.moteus.runners import ServoRunParams, run_servo
-    from hil.drives.moteus.servo import ServoParams
-    from hil.nodes import controller as cn
-    from hil.nodes.common import RunMode
-    from hil.signals import StopFlag
-    from hil.transport import BusSpec, open_bus
-    from plant_emulator.emulation import Emulation
-
-    sc = load_scenario("part-a", ["actuator.kind='moteus'"])
-    period_ns = round(sc.period_s * 1e9)
-    x0 = (sc.cases[0].x0[0], sc.cases[0].x0[1])
-    ch = f"bench-moteus-{os.getpid()}-{time.monotonic_ns()}"
-    eb = open_bus(BusSpec("virtual", ch), fd=True, extended=True)
-    cb = open_bus(BusSpec("virtual", ch), fd=True, extended=True)
-    stop = StopFlag()
-    emu = Emulation(sc.plant, sc.sensor, sc.period_s)
-    th = threading.Thread(target=lambda: run_servo(
-        eb, emu, x0, sc.actuator, ServoParams.of(sc.actuator, TIMEOUT_NS),
-        ServoRunParams(period_ns, True, steps=steps), stop=stop))
-    controller = make_controller(sc)
-    drive = controller_drive(sc.actuator, sc.period_s, 100, lockstep=True)
-    t0 = time.perf_counter()
-    th.start()
-    run = cn.run_lockstep(cb, controller, cn.ControllerParams(
-        RunMode.LOCKSTEP, sc.period_s, steps, TIMEOUT_NS), drive=drive)
-    wall = time.perf_counter() - t0
-    stop.set("end")
-    th.join()
-    eb.close()
-    cb.close()
-    if run.exit_code or len(run.u) != steps:
-        raise SystemExit(f"moteus lockstep run failed: {run.reason}")
-    return wall
 
 
 def _per_cycle_us(repeats: int) -> tuple[float, float]:
@@ -132,7 +93,7 @@ def bench_inprocess(seconds: float, repeats: int) -> None:
     for _ in range(repeats):   # interleaved, so both see the same load
         walls["bench"].append(shared._lockstep_wall("bench", steps))
         print(f"  lockstep {seconds:g} s Part A, bench: {walls['bench'][-1]:.2f} s wall", flush=True)
-        walls["moteus"].append(_moteus_lockstep_wall(steps))
+        walls["moteus"].append(shared._lockstep_wall("moteus", steps))
         print(f"  lockstep {seconds:g} s Part A, moteus: {walls['moteus'][-1]:.2f} s wall", flush=True)
     b, m = statistics.median(walls["bench"]), statistics.median(walls["moteus"])
     print(f"lockstep {steps} cycles: bench {b:.2f} s, moteus {m:.2f} s (medians of {repeats})")

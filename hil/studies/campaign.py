@@ -48,7 +48,7 @@ from hil.config import apply_overrides, read_document, scenario_from_document
 from hil.drives import KINDS
 from hil.errors import ConfigError
 from hil.faults.spec import (BUS_KINDS, PROCESS_KINDS, FaultKind, FaultSpec, check_faults_fit,
-                             parse_faults, plant_faults)
+                             parse_faults)
 
 MODES = ("lockstep", "realtime")
 LOCKSTEP_TIMEOUT_MS = 30000.0  # default watchdog and sensor timeout of lockstep cases (wall time)
