@@ -175,10 +175,10 @@ def _rt_pair(kind: str, bus: str, seconds: float, tmp: Path) -> tuple[dict[str, 
         ctl_args += ["--steps", str(steps), "--heartbeat-consumer-ms", "1000"]
         pair = run_pair(scenario, 0, "realtime", bus, tmp / kind, rt_priority=prio,
                         controller_args=ctl_args, timeout_s=seconds * 5 + 120)
-    else:
+    else:                  # moteus: its own watchdog only (it has no heartbeat to watch)
+        emu_args = ["--watchdog-ms", "100"] + ([] if kind == "moteus" else ["--peer-timeout-ms", "1000"])
         pair = run_pair(scenario, 0, "realtime", bus, tmp / kind, steps=steps, rt_priority=prio,
-                        emulator_args=["--watchdog-ms", "100", "--peer-timeout-ms", "1000"],
-                        controller_args=ctl_args, timeout_s=seconds * 5 + 120)
+                        emulator_args=emu_args, controller_args=ctl_args, timeout_s=seconds * 5 + 120)
     return pair.emulator, pair.controller
 
 
@@ -188,11 +188,13 @@ def _fmt(s: dict[str, float] | None) -> str:
     return f"median {s['median']:.1f} us, p99 {s['p99']:.1f} us, max {s['max']:.1f} us"
 
 
-def bench_realtime(bus: str, where: str, seconds: float) -> None:
+def bench_realtime(bus: str, where: str, seconds: float, profile: str = "cia402") -> None:
+    """1 kHz real time of ``profile`` beside the bench profile (the CiA 402, moteus and ODrive
+    benches); the overrun fraction of ``profile`` is the goal."""
     print(f"== 1 kHz real time, {seconds:g} s, {where} ({bus}): 'hil emulate' + 'hil control' ==",
           flush=True)
     with tempfile.TemporaryDirectory() as d:
-        for kind in ("bench", "cia402"):
+        for kind in ("bench", profile):
             e, c = _rt_pair(kind, bus, seconds, Path(d))
             cycles, overruns = c.get("cycles") or 0, c.get("overruns") or 0
             skipped = c.get("skipped_slots") or 0
@@ -209,9 +211,9 @@ def bench_realtime(bus: str, where: str, seconds: float) -> None:
             if c.get("exit_code") != 0:
                 missed.append(f"{kind} {where}: the run did not complete ({c.get('reason')})")
                 print(f"  {kind}: the run did not complete: MISSED")
-            if kind == "cia402":
+            if kind == profile:
                 _goal("overrun_fraction", over, GOALS["overrun_fraction"],
-                      f"cia402 overrun fraction ({where})")
+                      f"{profile} overrun fraction ({where})")
 
 
 def _in_netns(seconds: float) -> None:
@@ -229,18 +231,20 @@ def _in_netns(seconds: float) -> None:
         missed.append(f"netns part exited {rc}")
 
 
-def _in_vcan(seconds: float) -> None:
+def _in_vcan(seconds: float, profile: str = "cia402", script: str = __file__) -> None:
+    """bench_realtime over vcan0: here when this kernel has it, else ``script --where vcan`` in
+    the User-Mode-Linux guest."""
     from hil.transport import vcan_present
     if vcan_present():
         bench_realtime("socketcan:vcan0", "SocketCAN vcan0" + (
-            " in the UML guest" if os.environ.get("HIL_GUEST") == "uml" else ""), seconds)
+            " in the UML guest" if os.environ.get("HIL_GUEST") == "uml" else ""), seconds, profile)
         return
     from hil.guest import priority_prefix, run_in_guest
     prio = " ".join(priority_prefix()) or "no real-time priority (refused)"
     print(f"== vcan0 not on this kernel: re-running in the User-Mode-Linux guest ({prio} on the "
           "host, as the tests run it) ==", flush=True)
     os.chdir(ROOT)
-    rc = run_in_guest([sys.executable, __file__, "--where", "vcan", "--rt-seconds", str(seconds),
+    rc = run_in_guest([sys.executable, script, "--where", "vcan", "--rt-seconds", str(seconds),
                        "--report-missed"])
     if rc:
         missed.append(f"vcan part exited {rc}")

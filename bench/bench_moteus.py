@@ -23,11 +23,8 @@ from bench_cia402.py.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -103,50 +100,6 @@ def bench_inprocess(seconds: float, repeats: int) -> None:
           f"ratio {mot / bench:.2f}")
 
 
-def bench_realtime(seconds: float) -> None:
-    from hil.bench import run_pair
-
-    where = "SocketCAN vcan0" + (" in the UML guest" if os.environ.get("HIL_GUEST") == "uml" else "")
-    print(f"== 1 kHz real time, {seconds:g} s, {where}: 'hil emulate' + 'hil control' ==", flush=True)
-    steps = int(seconds * 1000)
-    prio = 50 if os.geteuid() == 0 else None
-    ctl_args = ["--sensor-timeout-ms", "1000", "--peer-timeout-ms", "1000"]
-    with tempfile.TemporaryDirectory() as d:
-        for kind in ("bench", "moteus"):
-            emu_args = ["--watchdog-ms", "100"] + ([] if kind == "moteus" else ["--peer-timeout-ms", "1000"])
-            pair = run_pair(["part-a", "--actuator", kind], 0, "realtime", "socketcan:vcan0",
-                            Path(d) / kind, steps=steps, rt_priority=prio, emulator_args=emu_args,
-                            controller_args=ctl_args, timeout_s=seconds * 5 + 120)
-            c = pair.controller
-            slots = c.get("cycles", 0) + (c.get("skipped_slots") or 0)
-            over = (c.get("overruns") or 0) / max(slots, 1)
-            print(f"  {kind:6s}: {c.get('reason')}; cycles {c.get('cycles')}, overruns "
-                  f"{c.get('overruns')} (skipped {c.get('skipped_slots')}), stale "
-                  f"{c.get('stale_sensor_cycles')}; wake lateness {shared._fmt(c.get('lateness_us'))}; "
-                  f"sensor -> command {shared._fmt(c.get('sensor_to_command_us'))}; compute "
-                  f"{shared._fmt(c.get('compute_us'))}", flush=True)
-            if c.get("exit_code") != 0:
-                shared.missed.append(f"{kind} realtime: the run did not complete ({c.get('reason')})")
-            if kind == "moteus":
-                shared._goal("overrun_fraction", over, GOALS["overrun_fraction"],
-                             "moteus overrun fraction (vcan)")
-
-
-def _in_vcan(seconds: float) -> None:
-    from hil.transport import vcan_present
-    if vcan_present():
-        bench_realtime(seconds)
-        return
-    from hil.guest import priority_prefix
-    print("== vcan0 not on this kernel: re-running in the User-Mode-Linux guest ==", flush=True)
-    script = ROOT / "hil" / "guest" / "vcan-guest"
-    rc = subprocess.run([*priority_prefix(), "bash", str(script), "--", sys.executable, __file__,
-                         "--where", "vcan", "--rt-seconds", str(seconds), "--report-missed"],
-                        cwd=ROOT).returncode
-    if rc:
-        shared.missed.append(f"vcan part exited {rc}")
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="lockstep run length (plant s)")
@@ -158,7 +111,7 @@ def main() -> int:
     if args.where in ("all", "inprocess"):
         bench_inprocess(args.seconds, args.repeats)
     if args.where in ("all", "vcan"):
-        _in_vcan(args.rt_seconds)
+        shared._in_vcan(args.rt_seconds, "moteus", __file__)
     if shared.missed:
         print("goals missed: " + "; ".join(shared.missed))
         return 1
