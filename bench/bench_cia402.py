@@ -250,6 +250,16 @@ def _in_vcan(seconds: float, profile: str = "cia402", script: str = __file__) ->
         missed.append(f"vcan part exited {rc}")
 
 
+def finish(report_missed: bool) -> int:
+    """The exit status of a bench: 1 when a goal was missed (each is listed)."""
+    if missed:
+        print("goals missed: " + "; ".join(missed))
+        return 1
+    if not report_missed:       # a part re-run in the guest or a namespace: its caller says it
+        print("all goals met")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="lockstep run length (plant s)")
@@ -263,12 +273,7 @@ def main() -> int:
         _in_netns(args.rt_seconds)
     if args.where in ("all", "vcan"):
         _in_vcan(args.rt_seconds)
-    if missed:
-        print("goals missed: " + "; ".join(missed))
-        return 1
-    if not args.report_missed:
-        print("all goals met")
-    return 0
+    return finish(args.report_missed)
 
 
 if __name__ == "__main__":

@@ -112,12 +112,7 @@ def main() -> int:
         bench_inprocess(args.seconds, args.repeats)
     if args.where in ("all", "vcan"):
         shared._in_vcan(args.rt_seconds, "moteus", __file__)
-    if shared.missed:
-        print("goals missed: " + "; ".join(shared.missed))
-        return 1
-    if not args.report_missed:
-        print("all goals met")
-    return 0
+    return shared.finish(args.report_missed)
 
 
 if __name__ == "__main__":

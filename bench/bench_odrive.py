@@ -54,12 +54,7 @@ def main() -> int:
         bench_inprocess(a.seconds, a.rounds)
     if a.where in ("all", "vcan"):
         shared._in_vcan(a.rt_seconds, "odrive", __file__)
-    if shared.missed:
-        print("goals missed: " + "; ".join(shared.missed))
-        return 1
-    if not a.report_missed:
-        print("all goals met")
-    return 0
+    return shared.finish(a.report_missed)
 
 
 if __name__ == "__main__":

@@ -46,6 +46,7 @@ from hypothesis import HealthCheck, settings
 # generating data.
 settings.register_profile("hil", deadline=None, suppress_health_check=[HealthCheck.too_slow])
 settings.load_profile("hil")
+pytest.register_assert_rewrite("pair_checks")   # its checks explain a failure as a test's do
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS_ENV = "HIL_VCAN_RESULTS"     # the guest session writes its reports here (JSON lines)

@@ -11,11 +11,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 from hil.config import load_scenario, make_controller
 from hil.lockstep import run_case
+from pair_checks import assert_bit_identical, lockstep_pair, report
 from hil.transport import BusSpec, CanTransport, RxFrame, open_bus
 
 pytestmark = pytest.mark.vcan
@@ -28,14 +28,6 @@ MANAGER_HEARTBEAT, DRIVE_EMCY = 0x700 + 0x7F, 0x081
 BOUND_MS, SLACK_MS = 500, 100   # consumer time long enough that a loaded guest's stall does not trip it
 
 
-def bits(a: Any) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64).view(np.uint64)
-
-
-def report(path: Path) -> dict[str, Any]:
-    return dict(json.loads(path.read_text()))
-
-
 def monitor() -> CanTransport:
     return open_bus(BusSpec("socketcan", "vcan0"), rcvbuf_bytes=32 << 20)
 
@@ -45,27 +37,12 @@ def test_cia402_lockstep_over_vcan_is_bit_identical_to_sim(vcan0: str, spawn: An
     """The whole Part A run, both cases (20000 cycles each), against `hil sim --actuator
     cia402` (the same PDO scaling and encoder quantisation in process)."""
     assert SC.steps == 20000
+    n = SC.steps
     for i, case in enumerate(SC.cases):
-        e_npz, c_npz = tmp_path / f"e{i}.npz", tmp_path / f"c{i}.npz"
-        emu = spawn("emulate", "part-a", *CIA, "--case", str(i), "--mode", "lockstep",
-                    "--trace", str(e_npz), "--report", str(tmp_path / f"e{i}.json"),
-                    name="emulator")
-        ctl = spawn("control", "part-a", *CIA, "--no-log", "--mode", "lockstep",
-                    "--trace", str(c_npz), "--report", str(tmp_path / f"c{i}.json"),
-                    name="controller")
-        t0 = time.perf_counter()
-        ref = run_case(SC, case, make_controller(SC))
-        assert ctl.wait(600) == 0, ctl.output() + "\n--- emulator ---\n" + emu.output()
-        assert emu.wait(30) == 0, emu.output()
-        print(f"case {i}: over vcan {time.perf_counter() - t0:.1f} s")
-        e, c = np.load(e_npz), np.load(c_npz)
-        n = SC.steps
-        assert len(c["u"]) == len(e["u"]) == n
-        assert np.array_equal(bits(c["y"]), bits(ref.y)), f"case {i}: measurements differ"
-        assert np.array_equal(bits(c["u"]), bits([d.u_n for d in ref.diagnostics]))
-        assert np.array_equal(bits(e["u"][:n]), bits(ref.u)), f"case {i}: applied forces differ"
-        assert np.array_equal(bits(np.c_[e["x1"][:n], e["x2"][:n]]), bits(ref.x))
-        er, cr = report(tmp_path / f"e{i}.json"), report(tmp_path / f"c{i}.json")
+        e, c, er, cr, ref = lockstep_pair(spawn, tmp_path, ["part-a", *CIA], i,
+                                          lambda: run_case(SC, case, make_controller(SC)),
+                                          controller_wait_s=600, emulator_wait_s=30)
+        assert_bit_identical(e, c, ref, n, i)
         assert cr["cycles"] == n and cr["exit_code"] == 0
         # the clean end: quick stop to Switch on disabled, NMT pre-operational
         assert er["drive_state"] == "SWITCH_ON_DISABLED" and er["nmt"]["drive"] == "PRE-OPERATIONAL"

@@ -13,11 +13,11 @@ from pathlib import Path
 from typing import Any
 
 import can
-import numpy as np
 import pytest
 
 from hil.config import load_scenario, make_controller
 from hil.lockstep import run_case
+from pair_checks import assert_bit_identical, lockstep_pair, report
 from moteus_doc_client import DocClient
 from test_moteus import doc_client_session
 
@@ -30,39 +30,16 @@ MOT = ["--actuator", "moteus"]
 SHORT = ["--set", "duration_s=5"]
 
 
-def bits(a: Any) -> np.ndarray:
-    return np.ascontiguousarray(a, dtype=np.float64).view(np.uint64)
-
-
-def report(path: Path) -> dict[str, Any]:
-    return dict(json.loads(path.read_text()))
-
-
 def test_moteus_lockstep_over_vcan_fd_is_bit_identical_to_sim(vcan0: str, spawn: Any,
                                                               tmp_path: Path) -> None:
     """Part A, both cases (5 s: 5000 cycles each), against `hil sim --actuator moteus`."""
     assert SC.steps == 5000
+    n = SC.steps
     for i, case in enumerate(SC.cases):
-        e_npz, c_npz = tmp_path / f"e{i}.npz", tmp_path / f"c{i}.npz"
-        emu = spawn("emulate", "part-a", *MOT, *SHORT, "--case", str(i), "--mode", "lockstep",
-                    "--trace", str(e_npz), "--report", str(tmp_path / f"e{i}.json"),
-                    name="emulator")
-        ctl = spawn("control", "part-a", *MOT, *SHORT, "--no-log", "--mode", "lockstep",
-                    "--trace", str(c_npz), "--report", str(tmp_path / f"c{i}.json"),
-                    name="controller")
-        t0 = time.perf_counter()
-        ref = run_case(SC, case, make_controller(SC))
-        assert ctl.wait(900) == 0, ctl.output() + "\n--- emulator ---\n" + emu.output()
-        assert emu.wait(30) == 0, emu.output()
-        print(f"case {i}: over vcan {time.perf_counter() - t0:.1f} s")
-        e, c = np.load(e_npz), np.load(c_npz)
-        n = SC.steps
-        assert len(c["u"]) == len(e["u"]) == n
-        assert np.array_equal(bits(c["y"]), bits(ref.y)), f"case {i}: measurements differ"
-        assert np.array_equal(bits(c["u"]), bits([d.u_n for d in ref.diagnostics]))
-        assert np.array_equal(bits(e["u"]), bits(ref.u)), f"case {i}: applied forces differ"
-        assert np.array_equal(bits(np.c_[e["x1"], e["x2"]]), bits(ref.x))
-        er, cr = report(tmp_path / f"e{i}.json"), report(tmp_path / f"c{i}.json")
+        e, c, er, cr, ref = lockstep_pair(spawn, tmp_path, ["part-a", *MOT, *SHORT], i,
+                                          lambda: run_case(SC, case, make_controller(SC)),
+                                          controller_wait_s=900, emulator_wait_s=30)
+        assert_bit_identical(e, c, ref, n, i)
         assert cr["cycles"] == n and cr["exit_code"] == 0
         assert er["reason"] == f"completed {n} samples" and er["mode_name"] == "STOPPED"
         assert er["rejected"] == {} and er["watchdog_trips"] == 0, er
