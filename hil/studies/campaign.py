@@ -744,7 +744,7 @@ def report_md(doc: dict[str, Any]) -> str:
              + (f" ({doc['inconclusive']} inconclusive: a stall of the machine)" if doc.get("inconclusive") else "")
              + f", {len(doc['cases'])} cases in "
              f"{doc['wall_s']:.1f} s (seed {doc['seed']}; file `{doc['file']}`).", "",
-             "| case | mode / bus | faults | result | evidence |", "| --- | --- | --- | --- | --- |"]
+             "| case | mode / bus / actuator | faults | result | evidence |", "| --- | --- | --- | --- | --- |"]
     for c in doc["cases"]:
         ev = c["evidence"]
         res = {"PASS": "PASS", "FAIL": "**FAIL**"}.get(c.get("status", ""), f"**{c.get('status')}**")
@@ -752,7 +752,8 @@ def report_md(doc: dict[str, Any]) -> str:
                f"ISE ratio {ev['ise'] / ev['ise_fault_free']:.3g}")
         evid = (f"{ise}; plant {ev['plant']['fault']}, controller {ev['controller']['fault']}; "
                 f"max \\|x1\\| {ev['max_abs_angle_rad'] or 0:.3g} rad")
-        lines.append(f"| {c['name']} | {c['mode']} / {c['bus']} | {'; '.join(c['faults'])} | {res} | {evid} |")
+        lines.append(f"| {c['name']} | {c['mode']} / {c['bus']} / {c['actuator']} | {'; '.join(c['faults'])} | "
+                     f"{res} | {evid} |")
     lines.append("")
     for c in doc["cases"]:
         lines += [f"## {c['name']}: {c.get('status') or ('PASS' if c['passed'] else 'FAIL')}", ""]
