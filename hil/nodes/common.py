@@ -40,6 +40,8 @@ WATCHDOG_CAP_NS = 100_000_000       # 100 ms: the longest real-time watchdog / s
 DEFAULT_TIMEOUT_PERIODS = 5         # default watchdog / sensor timeout, in periods
 LOCKSTEP_TIMEOUT_NS = 1_000_000_000  # default in lockstep (timing must not change the outcome)
 SEND_BUDGET_NS = 20_000_000         # lockstep and stop frames: how long a busy bus is retried
+PROBE_NS = 5_000_000                # lockstep stall probe: its sleep ...
+STALL_NS = 20_000_000               # ... and the oversleep that counts as a stall of the process
 
 
 def default_timeout_ns(period_ns: int, lockstep: bool) -> int:
@@ -145,6 +147,64 @@ def internal_fault(on_error: Callable[[Exception], None]) -> Iterator[None]:
         with contextlib.suppress(Exception):
             on_error(e)
         raise
+
+
+class StallProbe:
+    """How long this process did not run, for lockstep timeouts: a thread sleeps PROBE_NS at a
+    time and adds every oversleep of at least STALL_NS to ``total`` (a process not scheduled on a
+    loaded machine, a guest the host did not run). A stall is not a lost frame: the peer did not
+    run either, or its frames wait unread in the socket. A lockstep timeout armed at
+    ``mark = probe.total`` is due ``probe.since(mark)`` later, so a stall delays it by its length
+    instead of tripping it, and a frame really lost still trips it (the loop listens throughout;
+    the small oversleeps of a busy machine are not counted). Real-time loops do not use it: there
+    a stall is what the timeouts are for."""
+
+    def __init__(self, enabled: bool = True, on_start: Callable[[], None] | None = None) -> None:
+        """enabled=False (a simulated clock, which does not stall): no thread, total stays 0.
+        ``on_start`` runs first in the probe's thread (a real-time priority: the campaign's
+        real-time runner measures the machine's stalls with it)."""
+        import threading
+        self.total = 0
+        self.worst_ns = 0                      # the longest oversleep, counted or not ...
+        self.worst_at_ns: int | None = None    # ... and when the probe woke from it
+        self._slept_at: int | None = None      # when the probe last went to sleep
+        self._on_start = on_start
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        if enabled:
+            self._thread = threading.Thread(target=self._run, name="stall-probe", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        import time
+        if self._on_start is not None:
+            self._on_start()
+        while not self._stop.is_set():
+            self._slept_at = t0 = time.monotonic_ns()
+            time.sleep(PROBE_NS * 1e-9)
+            t1 = time.monotonic_ns()
+            late = t1 - t0 - PROBE_NS
+            if late > self.worst_ns:
+                self.worst_ns, self.worst_at_ns = late, t1
+            if late >= STALL_NS:
+                self.total += late
+
+    def since(self, mark: int, now_ns: int) -> int:
+        """The stalls since ``mark``, the one going on included: the loop may run again before
+        the probe does after a stall (the probe late by STALL_NS or more right now)."""
+        late = now_ns - self._slept_at - PROBE_NS if self._slept_at is not None else 0
+        return self.total - mark + (late if late >= STALL_NS else 0)
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(1.0)
+
+    def __enter__(self) -> "StallProbe":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class HeartbeatSchedule:

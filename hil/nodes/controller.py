@@ -65,6 +65,7 @@ from hil.drives.bench import BenchDrive
 from hil.errors import ConfigError
 from hil.nodes.common import (
     SEND_BUDGET_NS,
+    StallProbe,
     FrameSink,
     HeartbeatSchedule,
     PeerSupervisor,
@@ -452,7 +453,8 @@ def run_lockstep(transport: FrameTransport, controller: Controller, params: Cont
     """One controller step per new measurement sample, as run_case does it."""
     stop = stop if stop is not None else StopFlag()
     node, run, io = _setup(transport, params, clock, RunMode.LOCKSTEP, drive, events, frames)
-    with internal_fault(lambda e: _internal(node, io, clock, e)):
+    # a stall of this process is not a lost SENSOR (StallProbe)
+    with internal_fault(lambda e: _internal(node, io, clock, e)), StallProbe(clock is MONOTONIC) as stalls:
         drive = node.drive
         loop = ControlLoop(controller, sink)
         dt = params.period_s
@@ -468,6 +470,7 @@ def run_lockstep(transport: FrameTransport, controller: Controller, params: Cont
         give_up = start + params.start_timeout_ns
         beat = HeartbeatSchedule(params.status_period_ns or drive.heartbeat_period_ns, start)
         progress_ns = start
+        progress_mark = 0
         stopping = True
         drive.bring_up(io, give_up)
         sync_paced = _sync_paced(drive)
@@ -483,7 +486,8 @@ def run_lockstep(transport: FrameTransport, controller: Controller, params: Cont
             now = now_ns()
             # in lockstep only a measurement of the expected sample (or a re-send of the last one)
             # counts as progress: a plant that restarted or skipped samples times out too
-            if node.state is NodeState.RUNNING and now >= progress_ns + params.sensor_timeout_ns:
+            due_ns = progress_ns + params.sensor_timeout_ns + stalls.since(progress_mark, now)
+            if node.state is NodeState.RUNNING and now >= due_ns:
                 node.fail(Fault.SENSOR_TIMEOUT, f"sensor timeout: no valid SENSOR for the expected "
                                                 f"sample for {params.sensor_timeout_ns / 1e6:g} ms")
             else:
@@ -512,7 +516,7 @@ def run_lockstep(transport: FrameTransport, controller: Controller, params: Cont
                     break
                 deadline = min(beat.next_ns, give_up)
             else:
-                deadline = min(beat.next_ns, progress_ns + params.sensor_timeout_ns)
+                deadline = min(beat.next_ns, due_ns)
             if sync_paced:
                 deadline = min(deadline, cycle_sent_ns + resend_ns)
             rx = recv(max(deadline - now, 0) * 1e-9)
@@ -528,7 +532,7 @@ def run_lockstep(transport: FrameTransport, controller: Controller, params: Cont
                     continue
             expected = k % mod
             if m.sample == expected or (k > 0 and m.sample == (k - 1) % mod):
-                progress_ns = rx.rx_ns
+                progress_ns, progress_mark = rx.rx_ns, stalls.total
             if m.sample == expected:
                 if hold is not None:     # frozen: no step, the held answer; the plant still advances
                     send_all(send, hold.answer(k), now_ns() + budget)

@@ -15,7 +15,8 @@ Runners (the only code here that touches the bus or the clock):
   one period with its decoded force — so a run is bit-reproducible and independent of
   timing. While waiting it re-sends the same SENSOR frame every ``resend_ns`` (a controller
   that starts late, or a lost frame). Its watchdog runs on the wall clock, default 1 s: a
-  5 ms bound would let a scheduler hiccup change the outcome of a lockstep run.
+  5 ms bound would let a scheduler hiccup change the outcome of a lockstep run; and a stall
+  of the process (hil.nodes.common.StallProbe) does not count toward it.
 * ``run_realtime``: integrates the pendulum against the monotonic clock: each valid
   command takes effect when it arrives (zero-order hold, the RK4 interval is split there),
   SENSOR frames go out at a fixed rate on absolute deadlines (overruns skip ticks and are
@@ -39,6 +40,7 @@ from hil.errors import ConfigError
 from hil.metrics import CaseMetrics, case_metrics
 from hil.nodes.common import (
     SEND_BUDGET_NS,
+    StallProbe,
     HeartbeatSchedule,
     PeerSupervisor,
     RunMode,
@@ -243,7 +245,8 @@ def run_lockstep(transport: FrameTransport, emulation: Emulation, x0: tuple[floa
     sup = Supervised(node, params.supervision)
     run = EmulatorRun(EmulatorMode.LOCKSTEP, transport.name, params.period_ns / 1e9, node=node,
                       supervision=sup.trips)
-    with internal_fault(lambda e: _internal(node, transport, clock, e)):
+    # a stall of this process is not a lost COMMAND (StallProbe)
+    with internal_fault(lambda e: _internal(node, transport, clock, e)), StallProbe(clock is MONOTONIC) as stalls:
         period_ns = params.period_ns
         n = params.steps
         send = transport.send
@@ -277,13 +280,19 @@ def run_lockstep(transport: FrameTransport, emulation: Emulation, x0: tuple[floa
         ps, y = emulation.sample(ps)
         publish(ps, y, k)
         next_resend = now_ns() + params.resend_ns
+        wd_seen: int | None = None
+        wd_mark = 0
         while n is None or k < n:
             if stop:
                 run.reason = f"stopped by {stop.reason}"
                 break
             now = now_ns()
             plant_ns = k * period_ns
-            tripped = node.check_watchdog(now, plant_ns) or sup.check(now, plant_ns)
+            wd = node.watchdog_deadline_ns()
+            if wd != wd_seen:               # a valid COMMAND re-armed it: stalls count from here
+                wd_seen, wd_mark = wd, stalls.total
+            stalled = stalls.since(wd_mark, now)
+            tripped = node.check_watchdog(now - stalled, plant_ns) or sup.check(now, plant_ns)
             if beat.due(now, tripped or node.changed):
                 send(*node.status_frame(), now + budget)
             if now >= next_resend and math.isfinite(y):
@@ -296,8 +305,8 @@ def run_lockstep(transport: FrameTransport, emulation: Emulation, x0: tuple[floa
                 break
             deadline = min(beat.next_ns, next_resend)
             wd = node.watchdog_deadline_ns()
-            if wd is not None and wd < deadline:
-                deadline = wd
+            if wd is not None and wd + stalled < deadline:
+                deadline = wd + stalled
             if give_up is not None and node.commands == 0 and give_up < deadline:
                 deadline = give_up
             rx = recv(max(deadline - now, 0) * 1e-9)

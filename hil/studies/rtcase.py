@@ -29,11 +29,11 @@ import numpy as np
 from hil.errors import ConfigError
 from hil.faults.process import ProcessFaults, plan
 from hil.faults.spec import COMMON, KIND_PARAMS, PROCESS_KINDS, FaultSpec
+from hil.nodes.common import STALL_NS, StallProbe
 
 RT_WATCHDOG_MS = 100.0        # defaults of real-time cases: the plant's cap (hil.nodes.common) ...
 RT_SENSOR_TIMEOUT_MS = 200.0  # ... and twice that for the controller; both far above the ~50 ms
                               # stalls seen in a loaded CI guest
-PROBE_NS = 5_000_000          # the stall probe's sleep
 SETTLE_MS = 500.0             # the emulator runs this long after the last timeout could expire
 START_WAIT_S = 120.0          # both processes start and lock within this (a loaded guest is slow)
 RT_PRIORITY = 50              # SCHED_FIFO of the controller (the plant +10) when we are root
@@ -94,8 +94,7 @@ class Monitor:
     last_controller: tuple[str, str] | None = None
     frames: dict[str, int] = field(default_factory=dict)
     rx_errors: int = 0
-    stall_ns: int = 0                # the probe's worst oversleep: how long the machine stalled
-    stall_at_ns: int | None = None   # ... and when it woke from it
+    probe: Any = None                # a StallProbe above both nodes: how long the machine stalled
     _stop: threading.Event = field(default_factory=threading.Event)
     _ready: threading.Event = field(default_factory=threading.Event)
     _thread: threading.Thread | None = None
@@ -104,9 +103,7 @@ class Monitor:
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name="campaign-monitor", daemon=True)
         self._thread.start()
-        self._probe = threading.Thread(target=self._probe_stalls, name="campaign-stall-probe",
-                                       daemon=True)
-        self._probe.start()
+        self.probe = StallProbe(on_start=_runner_priority)
         self._ready.wait(10.0)
         if self.error:
             raise ConfigError(f"bus {self.bus}: {self.error}")
@@ -115,19 +112,7 @@ class Monitor:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(10.0)
-            self._probe.join(10.0)
-
-    def _probe_stalls(self) -> None:
-        """Sleep PROBE_NS at a time above both nodes and record the worst oversleep: a stall of
-        the whole machine (a guest the host did not run), which no SIGSTOP of a node causes."""
-        _runner_priority()
-        while not self._stop.is_set():
-            t0 = time.monotonic_ns()
-            time.sleep(PROBE_NS * 1e-9)
-            t1 = time.monotonic_ns()
-            late = t1 - t0 - PROBE_NS
-            if late > self.stall_ns:
-                self.stall_ns, self.stall_at_ns = late, t1
+            self.probe.close()
 
     def _run(self) -> None:
         import socket
@@ -401,9 +386,10 @@ def _observe(c: Any, sc: Any, pair: Any, mon: Monitor, faults: ProcessFaults | N
         ev.log_detail = "the controller was killed: its log has no footer"
     if log and Path(log).exists():
         ev.log_detail += "; " + _annotate(log, origin, period_ns, node_faults, faults, emu, plant_ns)
-    ev.stall_ms = round(mon.stall_ns / 1e6, 3)
-    if mon.stall_at_ns is not None and mon.stall_ns >= 20_000_000:
-        ev.timeline.append((ms(mon.stall_at_ns), f"the machine stalled {mon.stall_ns / 1e6:.1f} ms "
+    worst, worst_at = (mon.probe.worst_ns, mon.probe.worst_at_ns) if mon.probe else (0, None)
+    ev.stall_ms = round(worst / 1e6, 3)
+    if worst_at is not None and worst >= STALL_NS:
+        ev.timeline.append((ms(worst_at), f"the machine stalled {worst / 1e6:.1f} ms "
                                                  "(the stall probe woke that late)"))
         ev.timeline.sort(key=lambda x: (x[0] is None, x[0] or 0.0))
     for who, tr, key in (("plant", et, "lateness_ns"), ("controller", ct, None)):
