@@ -170,7 +170,8 @@ def _rt_pair(kind: str, bus: str, seconds: float, tmp: Path) -> tuple[dict[str, 
     prio = 50 if os.geteuid() == 0 else None
     scenario = ["part-a", "--actuator", kind]
     # the loops' timing is measured, not the timeout policy: timeouts as long as allowed
-    ctl_args = ["--sensor-timeout-ms", "1000", "--peer-timeout-ms", "1000"]
+    ctl_args = ["--sensor-timeout-ms", "1000", "--peer-timeout-ms", "1000",
+                "--skip-limit", "0"]   # measure the whole run: overruns never stop it here
     if kind == "cia402":   # the emulator runs until the manager's NMT stop
         ctl_args += ["--steps", str(steps), "--heartbeat-consumer-ms", "1000"]
         pair = run_pair(scenario, 0, "realtime", bus, tmp / kind, rt_priority=prio,
