@@ -78,21 +78,18 @@ def add_events(path: str | Path, events: Sequence[Annotation], *, by: str) -> in
                 for name, m in lf.metadata.items():
                     if name != "hil.log_end":
                         w.add_metadata(name, m)
-                cycle_lt: list[np.ndarray] = []
-                cycle_k: list[np.ndarray] = []
+                cycles: list[tuple[int, int]] = []   # (log_time, cycle) of every cycle copied
                 n_before = 0              # events the log holds already (the sequence goes on)
                 for data, index in lf.message_offsets():
                     for off in np.sort(np.concatenate(list(index.values()))) if index else ():
                         _, ln, ch, seq, lt, _pub = _HEAD.unpack_from(data, int(off))
                         w.add_message(ch, lt, data[int(off) + _HEAD.size:int(off) + 9 + ln], seq)
+                        if ch == cyc_ch:
+                            cycles.append((lt, seq))
                     n_before += len(index.get(ev_ch, ()))
-                    if cyc_ch in index:
-                        offs = index[cyc_ch]
-                        cycle_lt.append(np.array([_HEAD.unpack_from(data, int(o))[4] for o in offs], np.int64))
-                        cycle_k.append(np.array([_HEAD.unpack_from(data, int(o))[3] for o in offs], np.int64))
                     w.flush_chunk()
-                lts = np.concatenate(cycle_lt) if cycle_lt else np.zeros(0, np.int64)
-                ks = np.concatenate(cycle_k) if cycle_k else np.zeros(0, np.int64)
+                lts = np.array([c[0] for c in cycles], np.int64)
+                ks = np.array([c[1] for c in cycles], np.int64)
                 order = np.argsort(lts, kind="stable")
                 lts, ks = lts[order], ks[order]
                 cls = schema.message_classes(lf.schemas[lf.channel_defs[ev_ch][0]][2])[schema.EVENT_MESSAGE]
