@@ -1,13 +1,14 @@
 """Sweep throughput: single process vs the local pool vs Ray on this machine, side by side.
 
-    .venv/bin/python bench/bench_sweep.py [--points-per-worker K] [--duration S] [--json] [--quiet]
+    .venv/bin/python bench/bench_sweep.py [--rounds R] [--points-per-worker K] [--duration S] [--json] [--quiet]
 
 Goals (issue 13): the local pool runs at least 0.85 x cores x the single-process rate, Ray
 on the local machine at least 0.75 x; the per-task overhead of each executor is quoted (a
 task that returns its argument); the real-time factor of one lockstep run (simulated
 seconds per wall second) and where its time goes (cProfile, shares of the total).
-The single-process rate is measured before and after the parallel runs and the mean
-taken, so a change of load on this shared machine shows up as a spread, not as a ratio.
+Each round times the same points on one process, the local pool, Ray, and one process again
+(the reference is that round's mean single rate, so a change of load on this shared machine
+shows up as a spread between rounds, not as a ratio); the ratios quoted are the rounds' medians.
 Every executor is warmed up first (workers forked or started, modules imported), so the
 rates are steady-state; start-up times are printed apart.  Exits 1 when a goal is missed.
 A batched (vectorised) runner is not built: this bench says so and times the scalar one.
@@ -19,6 +20,7 @@ import argparse
 import cProfile
 import json
 import pstats
+import statistics
 import sys
 import time
 from typing import Any
@@ -97,7 +99,8 @@ def profile_run(duration_s: float) -> tuple[float, float, list[tuple[str, float]
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--points-per-worker", type=int, default=6, help="points per worker for each rate")
+    ap.add_argument("--points-per-worker", type=int, default=40, help="points per worker for each rate")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds; the ratios quoted are their medians")
     ap.add_argument("--duration", type=float, default=2.0, help="simulated seconds per point (default 2)")
     ap.add_argument("--workers", type=int, default=default_workers(), help="workers (default: all cores)")
     ap.add_argument("--no-ray", action="store_true", help="skip Ray (e.g. when it is not installed)")
@@ -109,54 +112,57 @@ def main() -> int:
     out: dict[str, Any] = {"workers": w, "points": n, "duration_s": args.duration}
     missed = []
 
+    tasks = points(n, args.duration, 1)                       # the same work for every executor
     serial = SerialExecutor()
-    rate(serial, points(1, args.duration, 99))                # warm: imports, model, caches
-    echo(args, f"bench_sweep: {w} workers, {n} points of {args.duration:g} s each")
-    r1a = rate(serial, points(max(2, n // w), args.duration, 1))
-    echo(args, f"  single process       {r1a:7.3f} runs/s")
+    rate(serial, points(2, args.duration, 99))                # warm: imports, model, caches
+    echo(args, f"bench_sweep: {w} workers, the same {n} points of {args.duration:g} s for each, "
+               f"{args.rounds} rounds (single, pool, ray, single again in each)")
 
     t0 = time.perf_counter()
     pool = LocalPool(w)
     rate(pool, points(w, args.duration, 98))                  # warm: workers forked and importing
     out["local_start_s"] = time.perf_counter() - t0
-    try:
-        r_local = rate(pool, points(n, args.duration, 2))
-        out["local_overhead_us"] = overhead_us(pool, 200 * w)
-    finally:
-        pool.close()
-    echo(args, f"  local pool           {r_local:7.3f} runs/s (start {out['local_start_s']:.2f} s, "
-               f"per-task overhead {out['local_overhead_us']:.0f} us)")
-
-    r_ray = None
+    ray_ex = None
     if not args.no_ray:
         t0 = time.perf_counter()
         try:
             ray_ex = RayExecutor(None, w)
+            rate(ray_ex, points(2 * w, args.duration, 97))    # warm: workers started and importing
+            out["ray_start_s"] = time.perf_counter() - t0
         except HilError as e:               # not installed, or the local node did not come up
             out["ray_error"] = str(e)
             missed.append("ray (did not start)")
-            echo(args, f"  ray (local)          did not start: {e}")
-        else:
-            try:
-                rate(ray_ex, points(w, args.duration, 97))
-                out["ray_start_s"] = time.perf_counter() - t0
-                r_ray = rate(ray_ex, points(n, args.duration, 3))
-                out["ray_overhead_us"] = overhead_us(ray_ex, 100 * w)
-            finally:
-                ray_ex.close()
-            echo(args, f"  ray (local)          {r_ray:7.3f} runs/s (start {out['ray_start_s']:.2f} s, "
-                       f"per-task overhead {out['ray_overhead_us']:.0f} us)")
-
-    r1b = rate(serial, points(max(2, n // w), args.duration, 4))
-    r1 = (r1a + r1b) / 2
-    echo(args, f"  single process again {r1b:7.3f} runs/s (mean {r1:.3f}, spread {abs(r1a - r1b) / r1:.0%})")
-    out.update(single_runs_per_s=[r1a, r1b], local_runs_per_s=r_local, ray_runs_per_s=r_ray)
-    out["local_ratio"] = r_local / (w * r1)
-    verdict = [f"local pool {out['local_ratio']:.2f} x cores x single (goal >= {GOAL_LOCAL})"]
+            echo(args, f"  ray (local) did not start: {e}")
+    rounds: list[dict[str, float]] = []
+    try:
+        for k in range(args.rounds):
+            r = {"single": rate(serial, tasks), "local": rate(pool, tasks)}
+            if ray_ex is not None:
+                r["ray"] = rate(ray_ex, tasks)
+            r["single_again"] = rate(serial, tasks)
+            ref = w * (r["single"] + r["single_again"]) / 2
+            r["local_ratio"] = r["local"] / ref
+            r["ray_ratio"] = r["ray"] / ref if ray_ex is not None else float("nan")
+            rounds.append(r)
+            echo(args, f"  round {k + 1}: single {r['single']:.2f} / {r['single_again']:.2f} runs/s, "
+                       f"pool {r['local']:.2f} ({r['local_ratio']:.2f} x cores x single)"
+                       + (f", ray {r['ray']:.2f} ({r['ray_ratio']:.2f} x)" if ray_ex is not None else ""))
+        out["local_overhead_us"] = overhead_us(pool, 200 * w)
+        if ray_ex is not None:
+            out["ray_overhead_us"] = overhead_us(ray_ex, 100 * w)
+    finally:
+        pool.close()
+        if ray_ex is not None:
+            ray_ex.close()
+    out["rounds"] = rounds
+    out["local_ratio"] = statistics.median(r["local_ratio"] for r in rounds)
+    echo(args, f"  local pool: start {out['local_start_s']:.2f} s, per-task overhead {out['local_overhead_us']:.0f} us")
+    verdict = [f"local pool {out['local_ratio']:.2f} x cores x single (median of {len(rounds)}; goal >= {GOAL_LOCAL})"]
     if out["local_ratio"] < GOAL_LOCAL:
         missed.append("local")
-    if r_ray is not None:
-        out["ray_ratio"] = r_ray / (w * r1)
+    if ray_ex is not None:
+        out["ray_ratio"] = statistics.median(r["ray_ratio"] for r in rounds)
+        echo(args, f"  ray (local): start {out['ray_start_s']:.2f} s, per-task overhead {out['ray_overhead_us']:.0f} us")
         verdict.append(f"ray {out['ray_ratio']:.2f} x (goal >= {GOAL_RAY})")
         if out["ray_ratio"] < GOAL_RAY:
             missed.append("ray")

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import hil  # noqa: F401  - before numpy loads: one BLAS thread per process (hil/__init__.py)
 import pytest
 from hypothesis import HealthCheck, settings
 
