@@ -212,12 +212,29 @@ _R = TypeVar("_R")
 
 
 def quiet(fn: Callable[_P, _R]) -> Callable[_P, _R]:
-    """Run fn inside quiet_gc(): for runners, so the collection happens before the clock starts."""
+    """Run fn inside quiet_gc(): for runners, so the collection happens before the clock starts;
+    the thread leaves SCHED_FIFO when fn returns (ordinary_priority)."""
     @functools.wraps(fn)
     def wrapper(*args: _P.args, **kwargs: _P.kwargs) -> _R:
-        with quiet_gc():
-            return fn(*args, **kwargs)
+        try:
+            with quiet_gc():
+                return fn(*args, **kwargs)
+        finally:
+            ordinary_priority()
     return wrapper
+
+
+def ordinary_priority() -> None:
+    """The calling thread back to SCHED_OTHER (its CPUs as they are) when it runs at a real-time
+    priority: what follows a loop (the garbage collection, reports, traces, the interpreter's
+    exit) must not starve a peer on the same CPU. Measured in the one-vCPU guest: a CiA 402
+    emulator that ended its loop at SCHED_FIFO 60 held the CPU for 184 ms while it wrote its
+    report and exited, and the controller (50) missed its sensor timeout by that much."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass   # not permitted: stay as it is
 
 
 # ------------------------------------------------------------------------------- statistics

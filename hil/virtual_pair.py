@@ -58,7 +58,7 @@ class PlantSide:
     rejected: dict[str, int] = field(default_factory=dict)
     clamped: int = 0
     invalid_samples: int = 0
-    latched_at_sample: int | None = None     # bench only: the first sample of the safe-state ramp
+    latched_at_sample: int | None = None     # the first sample of the safe state (its ramp)
     affected: list[dict[str, Any]] = field(default_factory=list)   # per bus fault
 
     @property
@@ -155,32 +155,14 @@ def _emulator(sc: Any, kind: ActuatorKind, bus: Any, emulation: Emulation, x0: t
     return plant_paced
 
 
-_CIA402_STATES = {"OPERATION_ENABLED": "RUNNING", "QUICK_STOP_ACTIVE": "SAFE_STOP",
-                  "FAULT_REACTION_ACTIVE": "FAULT", "FAULT": "FAULT"}
-
-
 def _plant_side(kind: ActuatorKind, run: Any, period_ns: int) -> PlantSide:
-    if kind is ActuatorKind.CIA402:
-        axis = run.axis
-        tr, dr = axis.trace, axis.drive
-        fault = ("WATCHDOG_TIMEOUT" if dr.counters.heartbeat_timeouts else
-                 "ACTUATOR_FAULT" if dr.error_code else "NONE")
-        return PlantSide(run.reason, np.asarray(tr.t_s), np.asarray(tr.x1), np.asarray(tr.u),
-                         _CIA402_STATES.get(dr.state.name, "READY"), fault,
-                         watchdog_trips=dr.counters.heartbeat_timeouts,
-                         rejected={"BAD_RPDO": dr.counters.bad_rpdos} if dr.counters.bad_rpdos else {},
-                         invalid_samples=axis.invalid_samples)
-    if kind is ActuatorKind.MOTEUS:
-        s, tr = run.servo, run.trace
-        return PlantSide(run.reason, np.asarray(tr.t_s), np.asarray(tr.x1), np.asarray(tr.u),
-                         s.state.name, s.fault.name, watchdog_trips=s.watchdog_trips,
-                         rejected=dict(s.rejects), clamped=s.clamped,
-                         invalid_samples=run.invalid_samples)
-    node = run.node
-    latched = None
-    if kind is ActuatorKind.BENCH and node.state.name in ("SAFE_STOP", "FAULT"):
-        latched = node.ramp_start_ns // period_ns
-    return PlantSide(run.reason, np.asarray(run.t_s), np.asarray(run.x1), np.asarray(run.u),
-                     node.state.name, node.fault.name, watchdog_trips=node.watchdog_trips,
-                     rejected=dict(node.rejects), clamped=sum(node.clamped.values()),
-                     invalid_samples=run.invalid_samples, latched_at_sample=latched)
+    """From the emulator's report (``summary()``, the bench's vocabulary for every kind, as
+    ``hil emulate --report`` writes it) and its trace."""
+    tr = run.axis.trace if kind is ActuatorKind.CIA402 else run.trace if kind is ActuatorKind.MOTEUS else run
+    s = run.summary()
+    latched = s.get("latched_at_s")
+    return PlantSide(run.reason, np.asarray(tr.t_s), np.asarray(tr.x1), np.asarray(tr.u),
+                     s.get("state", "INIT"), s.get("fault", "NONE"),
+                     watchdog_trips=int(s.get("watchdog_trips", 0)), rejected=dict(s.get("rejected", {})),
+                     clamped=sum(s.get("clamped", {}).values()), invalid_samples=int(s.get("invalid_samples", 0)),
+                     latched_at_sample=None if latched is None else round(latched * 1e9) // period_ns)

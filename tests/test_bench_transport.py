@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import errno
 import os
+import threading
 from typing import Any
 
 import can
@@ -221,3 +222,25 @@ def test_stats_us() -> None:
     s = stats_us([1000, 2000, 3000])
     assert s is not None and s["min"] == 1.0 and s["median"] == 2.0 and s["max"] == 3.0
     assert stats_us([]) is None
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root")
+def test_a_runner_ends_its_thread_at_an_ordinary_priority() -> None:
+    """What follows a real-time loop (reports, exit) must not starve a peer on its CPU."""
+    from hil.realtime import quiet
+
+    seen: dict[str, int] = {}
+
+    @quiet
+    def loop() -> None:
+        seen["inside"] = os.sched_getscheduler(0)
+
+    def body() -> None:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        loop()
+        seen["after"] = os.sched_getscheduler(0)
+
+    th = threading.Thread(target=body)
+    th.start()
+    th.join(10)
+    assert seen == {"inside": os.SCHED_FIFO, "after": os.SCHED_OTHER}

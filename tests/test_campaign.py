@@ -94,12 +94,6 @@ def test_a_violated_expectation_exits_1_and_says_which(tmp_path: Path, capsys: p
      "of the bench protocol (SENSOR); actuator.kind 'odrive' speaks its own protocol"),
     (('bus = "none"', 'bus = "none"\nactuator = ["moteus", "moteus"]'),
      "case[1].actuator must be a kind or a list of distinct kinds"),
-    (('bus = "none"', 'bus = "socketcan:vcan0"\nmode = "realtime"\nactuator = ["bench", "moteus"]'),
-     "case[1] (moteus).actuator 'moteus': real-time campaign cases run on the bench actuator only"),
-    (('bus = "none"\nfault = [{ kind = "sign_flip", start_sample = 100 }]\nexpect = { completed = true',
-      'bus = "virtual"\nactuator = "cia402"\nfault = [{ kind = "sign_flip", start_sample = 100 }]\n'
-      'expect = { force_zero_after_ms = 50, completed = true'),
-     "case[1].expect.force_zero_after_ms is observed on the bench actuator only"),
     (('start_sample = 100 }]\nexpect = { completed = true, final',
       'start_sample = 100 }, { kind = "drop", target = "SENSOR" }]\nexpect = { completed = true, final'),
      "case[1].fault[1].kind drop needs a bus"),

@@ -59,6 +59,11 @@ The controller side, ``Drive``, in call order:
     The explicit re-arm of a latched actuator (bench: COMMAND REARM; CANopen: fault reset,
     the rising edge of controlword bit 7, then the enable sequence). Sent only when the
     operator asks for it (``hil control --on-actuator-fault wait``, then SIGUSR1).
+``hold() -> frames``
+    What keeps an armed actuator waiting for the first set-point, sent once a period while the
+    real-time loop locks its phase to the measurement stream (ODrive: torque 0, its axis
+    watchdog being fed by set-points only; the others: none - the bench's plant arms on its
+    first COMMAND, CiA 402 needs no phase lock, moteus' watchdog starts with its first command).
 ``heartbeat(state, fault) -> frames``
     The controller node's own heartbeat (bench: CONTROLLER_STATUS; CANopen: NMT heartbeat
     0x700 + the manager's id), sent by the runner every ``heartbeat_period_ns`` and at once
@@ -275,6 +280,8 @@ class Drive(Protocol):
 
     def rearm(self, sample: int) -> Sequence[Frame]: ...
 
+    def hold(self) -> Sequence[Frame]: ...
+
     def heartbeat(self, state: NodeState, fault: Fault) -> Sequence[Frame]: ...
 
     def status(self) -> DriveStatus: ...
@@ -388,6 +395,25 @@ def link_of(config: ActuatorConfig, sensor: SensorParams | None = None) -> Link:
     from hil.drives.cia402.scaling import Cia402Link
     link = Cia402Link(cia402_params(config), (sensor or SensorParams()).counts_per_rev)
     return Link(link.sensor, link.command)
+
+
+def setpoint_id(config: ActuatorConfig) -> int:
+    """The arbitration id of the controller's real-time set-point frame for ``config`` (a 29-bit
+    id carries CAN_EFF_FLAG): the bench's COMMAND, CiA 402's RPDO1 (controlword + target torque),
+    ODrive's Set_Input_Torque of the motor axis, moteus' position command (no reply asked; its
+    stop has the same id). A bus monitor takes the first one as t = 0 of a real-time run."""
+    if config.kind is ActuatorKind.BENCH:
+        from hil.protocol import COMMAND_ID
+        return COMMAND_ID
+    if config.kind is ActuatorKind.CIA402:
+        from hil.drives.cia402.profile import RPDO_BASE
+        return RPDO_BASE[0] + config.node_id
+    if config.kind is ActuatorKind.ODRIVE:
+        from hil.drives.odrive.protocol import Cmd, arbitration_id
+        return arbitration_id(config.node_id, Cmd.SET_INPUT_TORQUE)
+    from hil.drives.moteus.scaling import CLIENT_ID, servo_id_of
+    from hil.transport import CAN_EFF_FLAG
+    return CAN_EFF_FLAG | CLIENT_ID << 8 | servo_id_of(config)
 
 
 def check_available(config: ActuatorConfig) -> None:

@@ -226,6 +226,9 @@ class BenchDrive:
     def rearm(self, sample: int) -> Sequence[Frame]:
         return (self._command(0.0, Mode.REARM, sample),)
 
+    def hold(self) -> Sequence[Frame]:
+        return ()
+
     def heartbeat(self, state: NodeState, fault: Fault) -> Sequence[Frame]:
         res = encode_status(Heartbeat(Node.CONTROLLER, state, fault, self.rx.total,
                                       self.tx.take(CONTROLLER_STATUS_ID)))

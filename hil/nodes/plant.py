@@ -190,7 +190,8 @@ class EmulatorRun:
                       "watchdog_trips": node.watchdog_trips, "supervision": list(self.supervision),
                       "rejected": dict(node.rejects),
                       "clamped": dict(node.clamped)})
-            if node.state in (NodeState.SAFE_STOP, NodeState.FAULT) and hasattr(node, "ramp_start_ns"):
+            if node.state in (NodeState.SAFE_STOP, NodeState.FAULT) and \
+                    getattr(node, "ramp_start_ns", None) is not None:
                 d["latched_at_s"] = node.ramp_start_ns / 1e9   # plant time the safe-state ramp began
         if self.origin_ns is not None:
             d["origin_ns"] = self.origin_ns      # monotonic clock (a campaign relates it to its own)

@@ -282,20 +282,6 @@ def _check_runnable(c: CaseSpec, key: str) -> None:
             raise ConfigError(f"{key}.expect.{k} needs the CAN nodes: set {key}.bus = 'virtual'")
 
 
-def _check_actuator(c: CaseSpec, key: str) -> None:
-    """What the bench can run on an actuator other than its own."""
-    if c.actuator == "bench":
-        return
-    if c.mode == "realtime":
-        raise ConfigError(f"{key}.actuator {c.actuator!r}: real-time campaign cases run on the bench "
-                          "actuator only in this build (the runner's monitor takes t = 0 from the "
-                          "bench's first COMMAND frame); run this case in lockstep")
-    check_faults_fit(c.faults, c.actuator, f"{key}.fault")
-    if "force_zero_after_ms" in c.expect:
-        raise ConfigError(f"{key}.expect.force_zero_after_ms is observed on the bench actuator only "
-                          f"(its plant records when its safe-state ramp began), not on {c.actuator!r}")
-
-
 def load_campaign(name_or_path: str) -> Campaign:
     """A shipped campaign by name (hil/campaigns/NAME.toml) or a TOML file; ConfigError on any
     bad key or value, naming it."""
@@ -334,7 +320,7 @@ def load_campaign(name_or_path: str) -> Campaign:
     # an actuator runs the scenario's own
     cases = tuple(replace(c, actuator=scenario_of(c).actuator.kind.value) for c in cases)
     for (key, _), c in zip(pairs, cases):
-        _check_actuator(c, key)
+        check_faults_fit(c.faults, c.actuator, f"{key}.fault")
     return Campaign(str(doc.get("name", Path(where).stem)), str(doc.get("description", "")), seed,
                     cases, where)
 

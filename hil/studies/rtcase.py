@@ -83,10 +83,13 @@ def fault_entry(f: FaultSpec) -> dict[str, Any]:
 
 @dataclass
 class Monitor:
-    """Listens on the case's bus: the first COMMAND, the first fault each node reports, the last
-    status of each, frames per id (stamps on the monotonic clock)."""
+    """Listens on the case's bus: the first set-point frame (t = 0), and on the bench protocol the
+    first fault each node reports, the last status of each and frames per id (stamps on the
+    monotonic clock). Other protocols: t = 0 only (hil.drives.setpoint_id); the nodes' own
+    reports are the evidence of their states (a killed node's last state is not read off the bus)."""
 
     bus: str
+    actuator: Any = None             # ActuatorConfig of the case (None: the bench's)
     first_command_ns: int | None = None
     plant_fault: tuple[int, str, str] | None = None        # (stamp, state, fault), first seen
     controller_stop: tuple[int, str, str] | None = None
@@ -118,19 +121,26 @@ class Monitor:
         import socket
         import struct
 
-        from hil.protocol import COMMAND_ID, CONTROLLER_STATUS_ID, PLANT_STATUS_ID, Heartbeat, decode
-        from hil.transport import open_bus, parse_bus
+        from hil.drives import ActuatorConfig, ActuatorKind, setpoint_id
+        from hil.protocol import CONTROLLER_STATUS_ID, PLANT_STATUS_ID, Heartbeat, decode
+        from hil.transport import CAN_EFF_FLAG, open_bus, parse_bus
 
-        names = {PLANT_STATUS_ID: "PLANT_STATUS", CONTROLLER_STATUS_ID: "CONTROLLER_STATUS",
-                 COMMAND_ID: "COMMAND"}
+        cfg = self.actuator or ActuatorConfig()
+        bench = cfg.kind is ActuatorKind.BENCH
+        fd = cfg.kind is ActuatorKind.MOTEUS
+        start_id = setpoint_id(cfg)
+        names = {start_id: "COMMAND" if bench else "setpoint"}
+        if bench:
+            names.update({PLANT_STATUS_ID: "PLANT_STATUS", CONTROLLER_STATUS_ID: "CONTROLLER_STATUS"})
         try:
-            mon = open_bus(parse_bus(self.bus), rcvbuf_bytes=32 << 20)
+            mon = open_bus(parse_bus(self.bus), rcvbuf_bytes=32 << 20, fd=fd, extended=fd)
             sock = getattr(mon, "_sock", None)
 
             def only(ids: Any) -> None:   # the kernel filters the rest (a one-vCPU guest is slow)
-                if sock is not None:
-                    sock.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER,
-                                    b"".join(struct.pack("=II", i, 0x7FF) for i in ids))
+                if sock is not None:      # (no id at all: nothing more is read)
+                    sock.setsockopt(socket.SOL_CAN_RAW, socket.CAN_RAW_FILTER, b"".join(
+                        struct.pack("=II", i, (0x1FFFFFFF if i & CAN_EFF_FLAG else 0x7FF) | CAN_EFF_FLAG)
+                        for i in ids))
             only(names)
         except Exception as exc:   # reported by start()
             self.error = str(exc)
@@ -149,10 +159,10 @@ class Monitor:
                 i = f.arbitration_id
                 name = names.get(i, hex(i))
                 self.frames[name] = self.frames.get(name, 0) + 1
-                if i == COMMAND_ID and self.first_command_ns is None:
+                if i == start_id and self.first_command_ns is None:
                     self.first_command_ns = f.stamp_ns
-                    only((PLANT_STATUS_ID, CONTROLLER_STATUS_ID))   # the statuses from now on
-                if i not in (PLANT_STATUS_ID, CONTROLLER_STATUS_ID):
+                    only((PLANT_STATUS_ID, CONTROLLER_STATUS_ID) if bench else ())  # the statuses from now on
+                if i not in (PLANT_STATUS_ID, CONTROLLER_STATUS_ID) or not bench:
                     continue
                 try:
                     st = decode(i, f.data)
@@ -244,7 +254,7 @@ def run_realtime_case(c: Any, sc: Any, work: Path, log: str | None,
     emu_args = ["--no-truth", "--watchdog-ms", f"{wd:g}", "--ramp-ms", f"{ramp_ms:g}", "--peer-timeout-ms", f"{peer:g}"]
     ctl_args = ["--sensor-timeout-ms", f"{st:g}", "--peer-timeout-ms", f"{peer:g}", "--quiet",
                 "--case", str(c.case), *(["--log", log] if log else ["--no-log"])]
-    mon = Monitor(c.bus)
+    mon = Monitor(c.bus, sc.actuator)
     mon.start()
     faults: ProcessFaults | None = None
     settle_ns = round((max(wd, st, peer) + ramp_ms + SETTLE_MS) * 1e6)
@@ -341,8 +351,12 @@ def _observe(c: Any, sc: Any, pair: Any, mon: Monitor, faults: ProcessFaults | N
     ev.fault_start_ms = ms(fault_ns)
     # ---- when each node reported its fault: its own record, else what the bus showed
     plant_ns = None
-    if "latched_at_s" in emu and emu.get("origin_ns") is not None and emu.get("fault") != "NONE":
+    if emu.get("latched_ns") is not None:   # the clock's time of the latch (CiA 402, moteus)
+        plant_ns = int(emu["latched_ns"])
+    elif "latched_at_s" in emu and emu.get("origin_ns") is not None and \
+            (emu.get("fault") != "NONE" or emu.get("watchdog_trips")):   # moteus: a stop clears it
         plant_ns = emu["origin_ns"] + round(emu["latched_at_s"] * 1e9)
+    if plant_ns is not None:
         ev.timeline.append((ms(plant_ns), f"plant latched {emu.get('state')} {emu.get('fault')} "
                                           "(its report)"))
     if mon.plant_fault is not None and (plant_ns is not None or not emu):

@@ -241,6 +241,9 @@ class Cia402Drive:
         cob, data, _ = self.mgr.command_frame(0.0, cw)
         return ((cob, data),)
 
+    def hold(self) -> Sequence[Frame]:
+        return ()
+
     def heartbeat(self, state: NodeState, fault: Fault) -> Sequence[Frame]:
         return ((P.HEARTBEAT_BASE + self.params.manager_node_id, b"\x05"),)
 

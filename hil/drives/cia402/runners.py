@@ -35,6 +35,8 @@ from plant_emulator.emulation import Emulation
 
 S = P.DriveState
 STEPS_GRACE_NS = 2_000_000_000     # after --steps samples, the manager's bring-down is answered
+BENCH_STATES = {"OPERATION_ENABLED": "RUNNING", "QUICK_STOP_ACTIVE": "SAFE_STOP",
+                "FAULT_REACTION_ACTIVE": "FAULT", "FAULT": "FAULT"}
 
 
 # ---------------------------------------------------------------------------------- emulator
@@ -64,6 +66,18 @@ class AxisRun:
     free_run_periods: int = 0
     last_heartbeat_ns: int | None = None
     quick_stop_ns: int | None = None       # when the heartbeat consumer tripped (clock)
+    origin_ns: int | None = None           # clock time of plant t = 0 (the first SYNC)
+
+    def bench_status(self) -> tuple[str, str, int]:
+        """(state, fault, watchdog trips) in the bench's vocabulary: the drive's state machine
+        (operation enabled RUNNING, quick stop SAFE_STOP, fault reaction / fault FAULT, else
+        READY); the heartbeat consumer is the watchdog; any other error code ACTUATOR_FAULT."""
+        dr = self.axis.drive if self.axis is not None else None
+        if dr is None:
+            return "INIT", "NONE", 0
+        trips = dr.counters.heartbeat_timeouts
+        fault = "WATCHDOG_TIMEOUT" if trips else "ACTUATOR_FAULT" if dr.error_code else "NONE"
+        return BENCH_STATES.get(dr.state.name, "READY"), fault, trips
 
     def summary(self) -> dict[str, Any]:
         a = self.axis
@@ -87,6 +101,16 @@ class AxisRun:
                 "last_heartbeat_ns": self.last_heartbeat_ns,
                 "heartbeat_timeout_ns": self.quick_stop_ns,
             })
+            state, fault, trips = self.bench_status()     # what a campaign checks, as for the bench
+            d.update({"state": state, "fault": fault, "watchdog_trips": trips,
+                      "rejected": {"BAD_RPDO": dr.counters.bad_rpdos} if dr.counters.bad_rpdos else {},
+                      "clamped": {}})
+            if dr.fault_ns is not None:
+                d["latched_at_s"] = dr.fault_ns / 1e9      # plant time of the fault reaction
+            if self.quick_stop_ns is not None:   # the clock's (plant time stops with the SYNCs)
+                d["latched_ns"] = self.quick_stop_ns
+        if self.origin_ns is not None:
+            d["origin_ns"] = self.origin_ns
         return d
 
     def summary_lines(self) -> list[str]:
@@ -112,6 +136,22 @@ class AxisRun:
         np.savez(path, t_s=arr(tr.t_s), x1=arr(tr.x1), x2=arr(tr.x2), y=arr(tr.y), u=arr(tr.u))
 
 
+class _SendsThrough:
+    """The bus as the canopen library's Network sees it: what the library sends itself (EMCY,
+    SDO answers) goes through the transport like every other frame, so a send that fails (the
+    interface down, a full queue) is counted there and never raises into the loop; periodic
+    tasks and the rest stay the bus's own."""
+
+    def __init__(self, bus: Any, send: Callable[[int, bytes], object]) -> None:
+        self._bus, self._send = bus, send
+
+    def send(self, msg: Any, timeout: float | None = None) -> None:
+        self._send(msg.arbitration_id, bytes(msg.data))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._bus, name)
+
+
 @quiet
 def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, float],
              cia: Cia402Params, params: AxisParams, *, clock: Clock = MONOTONIC,
@@ -125,9 +165,8 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
     def send(can_id: int, data: bytes) -> object:
         return transport.send(can_id, bytes(data), now_ns() + budget)
 
-    bus = getattr(transport, "bus", None)
     import canopen
-    net = canopen.Network(bus)
+    net = canopen.Network(_SendsThrough(getattr(transport, "bus", None), send))
     axis = EmulatedAxis(send, emulation, x0, cia, network=net)
     axis.strict_sync = params.lockstep
     run.axis = axis
@@ -189,6 +228,8 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
                 continue
             if rx.arbitration_id == P.SYNC_ID:
                 last_sync_ns = rx.rx_ns
+                if run.origin_ns is None:
+                    run.origin_ns = rx.rx_ns
                 if params.fault_at_sample is not None and axis.k + 1 == params.fault_at_sample:
                     drive.fault(P.ERR_OVERCURRENT, axis.plant_ns)
             axis.feed(rx.arbitration_id, rx.data, rx.rx_ns)

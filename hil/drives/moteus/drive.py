@@ -219,6 +219,9 @@ class MoteusDrive:
         """moteus leaves a fault or a position timeout on a stop command."""
         return (self._stop,)
 
+    def hold(self) -> Sequence[Frame]:
+        return ()
+
     def heartbeat(self, state: NodeState, fault: Fault) -> Sequence[Frame]:
         return ()
 

@@ -80,6 +80,7 @@ class ServoRun:
     skipped_ticks: int = 0          # realtime: plant periods skipped after an overrun
     invalid_samples: int = 0        # samples the sensor gave no value for (replied as NaN, as
                                     # moteus reports a register it has no value for)
+    origin_ns: int | None = None    # realtime: clock time of plant t = 0 (the first command)
 
     def summary(self) -> dict[str, Any]:
         d: dict[str, Any] = {"node": "emulator", "actuator": "moteus", "bus": self.bus,
@@ -91,9 +92,14 @@ class ServoRun:
             d.update({"state": s.state.name, "fault": s.fault.name,   # the bench's vocabulary
                       "servo_id": s.params.servo_id, "mode": int(s.mode), "mode_name": s.mode.name,
                       "fault_code": s.fault_code, "commands": s.commands, "replies": s.replies,
-                      "rejected": dict(s.rejects), "clamped": s.clamped,
+                      "rejected": dict(s.rejects), "clamped": {"max_torque": s.clamped} if s.clamped else {},
                       "ignored_latched": s.ignored_latched, "watchdog_trips": s.watchdog_trips,
                       "watchdog_ms": s.params.watchdog_ns / 1e6})
+            if s.tripped_ns is not None:
+                d["latched_at_s"] = s.tripped_ns / 1e9   # plant time the watchdog first tripped
+                d["latched_ns"] = s.tripped_clock_ns     # the clock's (plant time skips overruns)
+        if self.origin_ns is not None:
+            d["origin_ns"] = self.origin_ns
         return d
 
     def summary_lines(self) -> list[str]:
@@ -219,6 +225,7 @@ def run_servo(transport: FrameTransport, emulation: Emulation, x0: tuple[float, 
                     transport.send(*servo.answer(out.pending, k * period), now_ns() + budget)
             elif next_tick is None and servo.mode is Mode.POSITION:
                 next_tick = now_ns() + period
+                run.origin_ns = rx.rx_ns
     finally:
         run.transport = transport.stats.as_dict()
     return run

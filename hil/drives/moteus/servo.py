@@ -103,6 +103,8 @@ class MoteusServo:
         self.commands = 0                 # valid commands (position or stop)
         self.ignored_latched = 0          # position commands ignored in mode 1 / 11
         self.watchdog_trips = 0
+        self.tripped_ns: int | None = None  # plant time of the first watchdog trip (a stop clears the mode)
+        self.tripped_clock_ns: int | None = None   # ... and the clock's time of it
         self.replies = 0
         self.angle_rad = 0.0              # the pendulum encoder's reading (set by the runner)
         self._parsed: dict[bytes, R.Request] = {}
@@ -204,6 +206,8 @@ class MoteusServo:
         if due is None or now_ns < due:
             return False
         self.watchdog_trips += 1
+        if self.tripped_ns is None:
+            self.tripped_ns, self.tripped_clock_ns = plant_ns, now_ns
         self.ramp_from_nm, self.ramp_start_ns = self.torque_nm, plant_ns
         self.mode, self.torque_nm = Mode.TIMEOUT, 0.0
         return True

@@ -258,6 +258,11 @@ class OdriveDrive:
             out = self._frames_bring_up()
         return (*out, self._torque(0.0))
 
+    def hold(self) -> Sequence[Frame]:
+        """Torque 0: the armed axis' watchdog is fed by set-points only, and the real-time loop
+        locks its phase for up to 60 periods before its first one."""
+        return (self._torque(0.0),)
+
     def heartbeat(self, state: NodeState, fault: Fault) -> Sequence[Frame]:
         return ()        # CANSimple has no host heartbeat: every set-point feeds the axis watchdog
 

@@ -127,6 +127,7 @@ class OdriveEmulator:
         self.watchdog_trips = 0
         self.refused = Counter[str]()    # state requests refused, by reason
         self.fault = Fault.NONE
+        self.ramp_start_ns: int | None = None  # plant time of the first fault (its latch)
         self.changed = True
         self.streaming = False           # encoder messages started (first closed loop)
         self.published = -1              # last sample whose encoder frames went out
@@ -260,6 +261,7 @@ class OdriveEmulator:
             error = int(_FAULT_ERROR.get(fault, P.AxisError.ESTOP_REQUESTED))
             if self.fault is Fault.NONE:
                 self.fault = fault
+                self.ramp_start_ns = plant_ns     # the latch (disarmed at once: no ramp)
         self.streaming = True       # stopped after running: SAFE_STOP, not READY
         self._set_state(self.motor, S.IDLE, error)
 
