@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from hil.cli import main
+from hil.drives import ActuatorKind
 from hil.faults.spec import PROCESS_KINDS, FaultKind
 from hil.studies.campaign import load_campaign
 from logs.reader import read_events
@@ -145,3 +146,25 @@ expect = { completed = true, ise_ratio_min = 1.001 }
     refs = {by[f"offset-{k}"]["evidence"]["ise_fault_free"] for k in ("bench", "cia402", "odrive", "moteus")}
     assert len(refs) >= 3, refs
     assert by["nan-moteus"]["evidence"]["controller"]["rejected"] == {"IMPLAUSIBLE": 1}
+
+
+@pytest.mark.parametrize("kind", [k.value for k in ActuatorKind])
+def test_the_monitors_t0_is_each_protocols_setpoint_frame(kind: str) -> None:
+    """hil.drives.setpoint_id (t = 0 of a real-time case) is the id of the frame the controller's
+    drive sends as its set-point in real time (CiA 402's needs a bring-up: its RPDO1 is the
+    drive's node id + 0x200, one of its own ids)."""
+    from hil.drives import ActuatorConfig, controller_drive, setpoint_id
+    cfg = ActuatorConfig(kind=ActuatorKind(kind))
+    drive = controller_drive(cfg, 0.004, 5)
+    sid = setpoint_id(cfg)
+    if cfg.kind is ActuatorKind.CIA402:
+        assert sid == 0x200 + cfg.node_id and sid in drive.own_ids
+    else:
+        assert [f[0] for f in drive.setpoint(1.0, 0)] == [sid]
+
+
+def test_the_realtime_campaign_covers_every_actuator_with_process_faults() -> None:
+    camp = load_campaign("realtime")
+    for kind in ActuatorKind:
+        faults = {f.kind for c in camp.cases if c.actuator == kind.value for f in c.faults}
+        assert {FaultKind.NODE_KILL, FaultKind.BUS_DOWN} <= faults, kind

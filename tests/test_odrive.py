@@ -343,3 +343,36 @@ def test_readme_protocol_table_is_generated() -> None:
     from hil.drives.odrive.describe import describe_odrive
     readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
     assert describe_odrive() in readme, "README: re-run python -m hil.drives.odrive.describe"
+
+
+@pytest.mark.slow
+def test_realtime_pair_at_4_ms_keeps_the_armed_axis_watchdog_fed_while_it_locks(
+        virtual_bus: Callable[..., Any]) -> None:
+    """The controller arms the axis at bring-up, then locks its phase to the estimates for up to
+    60 periods (240 ms at 4 ms) before its first set-point; ODrive's axis watchdog (here 50 ms)
+    is fed by set-points only, so the drive's hold() (torque 0 once a period) must keep it fed.
+    Without it the axis tripped WATCHDOG_TIMER_EXPIRED before cycle 0 (a real-time campaign case)."""
+    sc = load_scenario("part-a", ["actuator.kind='odrive'", "period_s=0.004"])
+    period_ns = round(sc.period_s * 1e9)
+    emu_t, ctl_t = virtual_bus(), virtual_bus()
+    params = pn.EmulatorParams(RunMode.REALTIME, period_ns, None, SafetyParams(50_000_000),
+                               actuator=sc.actuator)
+    stop, out = StopFlag(), {}
+    th = threading.Thread(target=lambda: out.setdefault("emu", pn.run_realtime(
+        emu_t, Emulation(sc.plant, sc.sensor, sc.period_s), (0.05, 0.0), params, stop=stop)),
+        daemon=True)
+    th.start()
+    cparams = cn.ControllerParams(RunMode.REALTIME, sc.period_s, 100, 1_000_000_000)
+    drive = controller_drive(sc.actuator, sc.period_s, cparams.max_gap_samples, sensor=sc.sensor)
+    try:
+        run = cn.run_realtime(ctl_t, make_controller(sc), cparams, drive=drive)
+    finally:
+        stop.set("test end")
+        th.join(10)
+        ctl_t.close()
+        emu_t.close()
+    assert run.reason == "completed 100 slots", run.reason
+    emu = out["emu"]
+    assert emu.node.watchdog_trips == 0 and emu.node.fault.name == "NONE"
+    assert emu.node.commands > 100       # the held torque-0 set-points came before the loop's own
+    assert [f[0] for f in drive.hold()] == [P.arbitration_id(MOTOR, P.Cmd.SET_INPUT_TORQUE)]

@@ -1,11 +1,12 @@
 """One real-time campaign case on SocketCAN: ``hil emulate`` and ``hil control`` as two processes
-(hil.bench.run_pair), the case's faults positioned by time since the first COMMAND.
+(hil.bench.run_pair), the case's faults positioned by time since the first set-point frame (the
+bench's COMMAND, or the actuator protocol's: hil.drives.setpoint_id).
 
 Bus and plant faults go to the emulator in the scenario file written for the case (it applies
 them to its own traffic, hil.faults.bus); process and interface faults are applied here, by
 PID, to the processes run_pair started (hil.faults.process). A monitor on the same bus (an
-independent listener in this process) stamps the first COMMAND (t = 0 of every fault) and the
-first status frame in which each node reports its fault. Evidence: both --report JSON files,
+independent listener in this process) stamps the first set-point (t = 0 of every fault) and, on
+the bench protocol, the first status frame in which each node reports its fault. Evidence: both --report JSON files,
 both traces, the controller's MCAP log, the process outputs and exit codes, and a timeline
 (ms since the first COMMAND). Times are all on the one monotonic clock of this machine (or
 guest): bus stamps, the emulator's plant origin, the controller's end, the faults applied.
