@@ -7,9 +7,10 @@ hil.drives.cia402.runners.run_axis, SYNC-paced; moteus: run_servo on CAN FD).
 
 ``PlantSide`` says what the emulator did in the bench's vocabulary whatever the kind (state
 INIT / READY / RUNNING / SAFE_STOP / FAULT, a hil.protocol.Fault name, watchdog trips, rejected
-frames by kind), so a campaign checks every actuator the same way. Bus faults act on the bench
-protocol's frames (hil.faults.bus) and are refused for the other kinds before anything runs
-(hil.faults.spec.check_faults_fit); plant faults act through the emulation, for every kind.
+frames by kind), so a campaign checks every actuator the same way. Bus faults act on the
+emulator's side of the bus, on the frames of the kind's own protocol (hil.faults.bus with
+hil.drives.wire_frames; a target the protocol does not carry is refused before anything runs,
+hil.faults.spec.check_faults_fit); plant faults act through the emulation, for every kind.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from hil.drives import ActuatorKind, SafetyParams, cia402_params, controller_drive
+from hil.drives import ActuatorKind, SafetyParams, cia402_params, controller_drive, wire_frames
 from hil.faults.spec import BUS_KINDS, FaultSpec, check_faults_fit, plant_faults
 from hil.nodes import controller as cn
 from hil.nodes import plant as pn
@@ -84,11 +85,9 @@ def run_virtual_pair(sc: Any, case: int, controller: Any, p: PairParams, *,
     bus_faults: Sequence[FaultSpec] = [f for f in sc.faults if f.kind in BUS_KINDS]
     plant_bus: Any = open_bus(spec, rcvbuf_bytes=None, fd=fd, extended=fd)
     ctl_bus: Any = open_bus(spec, rcvbuf_bytes=None, fd=fd, extended=fd)
-    if kind is ActuatorKind.BENCH:     # the bench protocol's frames, where bus faults act
-        plant_bus = FaultyTransport(plant_bus, bus_faults, lockstep=True, period_ns=period_ns,
-                                    seed=p.seed, on_event=on_bus_event, node="plant")
-        ctl_bus = FaultyTransport(ctl_bus, [], lockstep=True, period_ns=period_ns, seed=p.seed,
-                                  on_event=on_bus_event, node="controller")
+    plant_bus = FaultyTransport(plant_bus, bus_faults, lockstep=True, period_ns=period_ns,  # its side
+                                seed=p.seed, on_event=on_bus_event, node="plant",
+                                frames=wire_frames(sc.actuator, lockstep=True))
     emulation = Emulation(sc.plant, sc.sensor, sc.period_s, plant_faults(sc.faults, sc.period_s, p.seed),
                           on_plant_event)
     cparams = cn.ControllerParams(RunMode.LOCKSTEP, sc.period_s, p.steps, p.sensor_timeout_ns)
@@ -124,8 +123,7 @@ def run_virtual_pair(sc: Any, case: int, controller: Any, p: PairParams, *,
     if "error" in out:
         raise out["error"]
     side = _plant_side(kind, out["e"], period_ns)
-    if kind is ActuatorKind.BENCH:
-        side.affected = plant_bus.summary() + ctl_bus.summary()
+    side.affected = plant_bus.summary()
     return crun, side
 
 

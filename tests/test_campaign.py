@@ -10,7 +10,7 @@ import pytest
 
 from hil.cli import main
 from hil.drives import ActuatorKind
-from hil.faults.spec import PROCESS_KINDS, FaultKind
+from hil.faults.spec import BUS_KINDS, E2E_KINDS, PLANT_KINDS, PROCESS_KINDS, FaultKind
 from hil.studies.campaign import load_campaign
 from logs.reader import read_events
 
@@ -39,6 +39,10 @@ def test_default_campaign_passes_in_lockstep_and_covers_every_fault_kind(tmp_pat
     camp = load_campaign("default")
     kinds = {f.kind for c in camp.cases for f in c.faults}
     assert kinds == set(FaultKind) - PROCESS_KINDS    # process kinds: the realtime campaign (vcan)
+    carried = set(BUS_KINDS) - E2E_KINDS               # the bus kinds a protocol without E2E carries
+    for kind in ("cia402", "odrive", "moteus"):
+        on = {f.kind for c in camp.cases if c.actuator == kind for f in c.faults}
+        assert on == PLANT_KINDS | carried, (kind, on ^ (PLANT_KINDS | carried))
     out = tmp_path / "default"
     rc = main(["campaign", "default", "--out", str(out), "--jobs", "2", "--quiet"])
     doc = json.loads((out / "results.json").read_text())
@@ -91,8 +95,8 @@ def test_a_violated_expectation_exits_1_and_says_which(tmp_path: Path, capsys: p
     (('completed = true, final', 'completd = true, final'), "unknown key case[1].expect.completd"),
     (('bus = "none"', 'bus = "none"\nactuator = "stepper"'),
      "case[1].actuator must be one of bench, cia402, odrive, moteus, got 'stepper'"),
-    (('name = "crc"', 'name = "crc"\nactuator = "odrive"'), "case[0].fault[0].kind corrupt acts on a frame "
-     "of the bench protocol (SENSOR); actuator.kind 'odrive' speaks its own protocol"),
+    (('name = "crc"', 'name = "crc"\nactuator = "odrive"'), "case[0].fault[0].target 'SENSOR' is not a frame "
+     "of actuator.kind 'odrive' (its frames: Set_Input_Torque, Get_Encoder_Estimates"),
     (('bus = "none"', 'bus = "none"\nactuator = ["moteus", "moteus"]'),
      "case[1].actuator must be a kind or a list of distinct kinds"),
     (('start_sample = 100 }]\nexpect = { completed = true, final',
@@ -150,13 +154,13 @@ expect = { completed = true, ise_ratio_min = 1.001 }
 
 @pytest.mark.parametrize("kind", [k.value for k in ActuatorKind])
 def test_the_monitors_t0_is_each_protocols_setpoint_frame(kind: str) -> None:
-    """hil.drives.setpoint_id (t = 0 of a real-time case) is the id of the frame the controller's
+    """hil.drives.wire_frames' origin (t = 0 of a real-time case) is the id of the frame the controller's
     drive sends as its set-point in real time (CiA 402's needs a bring-up: its RPDO1 is the
     drive's node id + 0x200, one of its own ids)."""
-    from hil.drives import ActuatorConfig, controller_drive, setpoint_id
+    from hil.drives import ActuatorConfig, controller_drive, wire_frames
     cfg = ActuatorConfig(kind=ActuatorKind(kind))
     drive = controller_drive(cfg, 0.004, 5)
-    sid = setpoint_id(cfg)
+    sid = wire_frames(cfg, lockstep=False).origin_id
     if cfg.kind is ActuatorKind.CIA402:
         assert sid == 0x200 + cfg.node_id and sid in drive.own_ids
     else:

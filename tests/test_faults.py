@@ -124,17 +124,28 @@ def test_scenario_fault_table_is_validated_before_anything_runs() -> None:
     assert scenario_from_document(doc).faults[0].kind is FaultKind.SENSOR_OFFSET
 
 
-@pytest.mark.parametrize("kind", ["cia402", "odrive", "moteus"])
-def test_bus_faults_are_refused_on_an_actuator_that_does_not_carry_the_bench_frames(kind: str) -> None:
+@pytest.mark.parametrize(("kind", "own"), [("cia402", "RPDO1"), ("odrive", "Set_Input_Torque"),
+                                           ("moteus", "REPLY")])
+def test_bus_faults_name_the_frames_of_the_actuators_own_protocol(kind: str, own: str) -> None:
     doc = read_document("part-a")
     doc["actuator"] = {"kind": kind}
     doc["fault"] = [{"kind": "sensor_offset", "start_sample": 10, "value": 0.01},
-                    {"kind": "corrupt", "target": "COMMAND", "start_sample": 10}]
-    with pytest.raises(ConfigError, match=rf"fault\[1\]\.kind corrupt acts on a frame of the bench protocol "
-                                          rf"\(COMMAND\); actuator.kind '{kind}' speaks its own protocol"):
+                    {"kind": "corrupt", "target": "SENSOR", "start_sample": 10}]
+    with pytest.raises(ConfigError, match=rf"fault\[1\]\.target 'SENSOR' is not a frame of actuator.kind "
+                                          rf"'{kind}' \(its frames: .*{own}"):
         scenario_from_document(doc)
-    doc["fault"] = doc["fault"][:1]           # a plant fault acts through the emulation: any kind
-    assert scenario_from_document(doc).faults[0].kind is FaultKind.SENSOR_OFFSET
+    doc["fault"][1] = {"kind": "corrupt", "target": own, "start_sample": 10, "field": "crc"}
+    with pytest.raises(ConfigError, match=rf"fault\[1\] \(corrupt {own}\): field crc acts on the bench "
+                                          rf"protocol's E2E .* '{kind}' has none"):
+        scenario_from_document(doc)
+    doc["fault"][1] = {"kind": "skip_counter", "target": own, "start_sample": 10}
+    with pytest.raises(ConfigError, match=r"kind skip_counter acts on the bench protocol's E2E"):
+        scenario_from_document(doc)
+    doc["fault"][1] = {"kind": "corrupt", "target": own, "start_sample": 10}
+    assert scenario_from_document(doc).faults[1].target == own
+    doc["actuator"] = {"kind": "bench"}
+    with pytest.raises(ConfigError, match=rf"target '{own}' is not a frame of actuator.kind 'bench'"):
+        scenario_from_document(doc)
 
 
 def test_run_case_refuses_bus_faults_with_a_clear_error() -> None:

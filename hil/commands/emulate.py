@@ -33,6 +33,7 @@ or with the plant diverged, 2 = configuration or bus error (nothing was sent).
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
 from hil.commands import add_scenario_arguments, scenario_overrides
 from hil.commands._bench import (
@@ -124,7 +125,6 @@ def run(args: argparse.Namespace) -> int:
                                actuator=scenario.actuator,
                                supervision=supervision(args, mode, CONTROLLER_STATUS_PERIOD_NS))
     from hil.faults.spec import BUS_KINDS, PROCESS_KINDS, plant_faults
-    bus_faults = [f for f in scenario.faults if f.kind in BUS_KINDS]
     for i, f in enumerate(scenario.faults):
         if f.kind in PROCESS_KINDS:
             raise ConfigError(f"fault[{i}].kind {f.kind.value} acts on a process or the interface; "
@@ -145,11 +145,8 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--fault-at-sample needs --actuator cia402 or moteus")
 
     # ---- open the bus, then start
-    _, transport, _ = open_transport(args, "hil emulate")
-    if bus_faults:
-        from hil.faults.bus import FaultyTransport
-        transport = FaultyTransport(transport, bus_faults, lockstep=mode is RunMode.LOCKSTEP,
-                                    period_ns=period_ns, node="plant")
+    transport = _with_faults(open_transport(args, "hil emulate")[1], scenario,
+                             mode is RunMode.LOCKSTEP, period_ns)
     stop = StopFlag()
     try:
         say(f"hil emulate: {scenario.name} case {args.case} ({case.name}), {mode.value}, period "
@@ -160,18 +157,39 @@ def run(args: argparse.Namespace) -> int:
             result = runner(transport, emulation, (case.x0[0], case.x0[1]), params, stop=stop)
     finally:
         transport.close()
-    summary = result.summary()
-    summary.update({"scenario": scenario.name, "case": args.case, "x0": list(case.x0),
-                    "watchdog_ms": node_params.watchdog_ns / 1e6, "period_s": scenario.period_s,
-                    "faults": [{"fault": i, "kind": f.kind.value, "samples_affected": n}
-                               for i, (f, n) in enumerate(zip(emulation.faults, emulation.affected))]
-                              + (transport.summary() if bus_faults else [])})
+    summary = _summary(result, scenario, args, case, emulation, transport)
+    summary["watchdog_ms"] = node_params.watchdog_ns / 1e6
     for line in result.summary_lines():
         say(line)
     write_outputs(args, summary, result)
     if result.reason.startswith(("no command", "plant state")):
         return 1
     return 0
+
+
+def _with_faults(transport: Any, scenario: Any, lockstep: bool, period_ns: int) -> Any:
+    """The transport with the scenario's bus faults on it (on the frames of its actuator's
+    protocol, hil.drives.wire_frames), or as it is when it has none."""
+    from hil.drives import wire_frames
+    from hil.faults.spec import BUS_KINDS
+    bus_faults = [f for f in scenario.faults if f.kind in BUS_KINDS]
+    if not bus_faults:
+        return transport
+    from hil.faults.bus import FaultyTransport
+    return FaultyTransport(transport, bus_faults, lockstep=lockstep, period_ns=period_ns,
+                           node="plant", frames=wire_frames(scenario.actuator, lockstep))
+
+
+def _summary(result: Any, scenario: Any, args: argparse.Namespace, case: Any, emulation: Any,
+             transport: Any) -> dict[str, Any]:
+    """The run's --report: its summary, the case, and what each fault touched."""
+    summary = result.summary()
+    summary.update({"scenario": scenario.name, "case": args.case, "x0": list(case.x0),
+                    "period_s": scenario.period_s,
+                    "faults": [{"fault": i, "kind": f.kind.value, "samples_affected": n}
+                               for i, (f, n) in enumerate(zip(emulation.faults, emulation.affected))]
+                              + (transport.summary() if hasattr(transport, "summary") else [])})
+    return summary
 
 
 def _run_cia402(args: argparse.Namespace, scenario, case, emulation, period_ns: int,
@@ -187,7 +205,8 @@ def _run_cia402(args: argparse.Namespace, scenario, case, emulation, period_ns: 
                         fault_at_sample=args.fault_at_sample, steps=args.steps or None,
                         lockstep=args.mode == "lockstep")
     cia = cia402_params(scenario.actuator)
-    _, transport, _ = open_transport(args, "hil emulate")
+    transport = _with_faults(open_transport(args, "hil emulate")[1], scenario,
+                             args.mode == "lockstep", period_ns)
     stop = StopFlag()
     try:
         say(f"hil emulate: {scenario.name} case {args.case} ({case.name}), cia402 drive node "
@@ -198,9 +217,7 @@ def _run_cia402(args: argparse.Namespace, scenario, case, emulation, period_ns: 
                               stop=stop)
     finally:
         transport.close()
-    summary = result.summary()
-    summary.update({"scenario": scenario.name, "case": args.case, "x0": list(case.x0),
-                    "period_s": scenario.period_s})
+    summary = _summary(result, scenario, args, case, emulation, transport)
     for line in result.summary_lines():
         say(line)
     write_outputs(args, summary, result)
@@ -223,7 +240,8 @@ def _run_moteus(args: argparse.Namespace, scenario, case, emulation, period_ns: 
     servo = ServoParams.of(scenario.actuator, watchdog_ns, safety.ramp_ns)
     params = ServoRunParams(period_ns, args.mode == "lockstep", steps=steps or None,
                             start_timeout_ns=start_timeout, fault_at_sample=args.fault_at_sample)
-    _, transport, _ = open_transport(args, "hil emulate", fd=True)
+    transport = _with_faults(open_transport(args, "hil emulate", fd=True)[1], scenario,
+                             args.mode == "lockstep", period_ns)
     stop = StopFlag()
     try:
         say(f"hil emulate: {scenario.name} case {args.case} ({case.name}), moteus servo id "
@@ -234,9 +252,7 @@ def _run_moteus(args: argparse.Namespace, scenario, case, emulation, period_ns: 
                                servo, params, stop=stop)
     finally:
         transport.close()
-    summary = result.summary()
-    summary.update({"scenario": scenario.name, "case": args.case, "x0": list(case.x0),
-                    "period_s": scenario.period_s})
+    summary = _summary(result, scenario, args, case, emulation, transport)
     for line in result.summary_lines():
         say(line)
     write_outputs(args, summary, result)

@@ -397,23 +397,74 @@ def link_of(config: ActuatorConfig, sensor: SensorParams | None = None) -> Link:
     return Link(link.sensor, link.command)
 
 
-def setpoint_id(config: ActuatorConfig) -> int:
-    """The arbitration id of the controller's real-time set-point frame for ``config`` (a 29-bit
-    id carries CAN_EFF_FLAG): the bench's COMMAND, CiA 402's RPDO1 (controlword + target torque),
-    ODrive's Set_Input_Torque of the motor axis, moteus' position command (no reply asked; its
-    stop has the same id). A bus monitor takes the first one as t = 0 of a real-time run."""
-    if config.kind is ActuatorKind.BENCH:
+class WireFrames(NamedTuple):
+    """An actuator protocol's frames as the bus faults (hil.faults.bus) see them."""
+
+    names: dict[str, int]        # a fault's target name -> arbitration id (CAN_EFF_FLAG for 29 bits)
+    pacing_id: int | None        # lockstep position: each frame of this id is one sample (None:
+                                 # the bench's frames carry their sample index)
+    origin_id: int               # real time: t = 0 is the first frame of this id (the set-point)
+    e2e: bool                    # CRC and counter in the payload (the bench's AUTOSAR E2E)
+
+
+# the targets a bus fault may name, per protocol, besides "setpoint" and "measurement" (every
+# protocol's: the bench's COMMAND / SENSOR, CiA 402's RPDO1 / ENCODER_TPDO1, ODrive's
+# Set_Input_Torque / Get_Encoder_Estimates, moteus' COMMAND / REPLY)
+WIRE_NAMES: dict[str, tuple[str, ...]] = {
+    "cia402": ("SYNC", "RPDO1", "TPDO1", "ENCODER_TPDO1", "HEARTBEAT", "DRIVE_HEARTBEAT", "EMCY"),
+    "odrive": ("Set_Input_Torque", "Get_Encoder_Estimates", "Heartbeat", "Set_Axis_State"),
+    "moteus": ("COMMAND", "REPLY"),
+}
+ALIASES = ("setpoint", "measurement")
+_ALIASED = {"bench": ("COMMAND", "SENSOR"), "cia402": ("RPDO1", "ENCODER_TPDO1"),
+            "odrive": ("Set_Input_Torque", "Get_Encoder_Estimates"), "moteus": ("COMMAND", "REPLY")}
+
+
+def wire_frames(config: ActuatorConfig, lockstep: bool) -> WireFrames:
+    """The frames of ``config``'s protocol by name. CiA 402: SYNC, RPDO1 (the drive's controlword
+    + target torque), TPDO1 (its statusword + motor position), ENCODER_TPDO1 (the pendulum angle),
+    HEARTBEAT (the manager's), DRIVE_HEARTBEAT, EMCY (the drive's); a lockstep sample is a SYNC.
+    ODrive: Set_Input_Torque (motor axis), Get_Encoder_Estimates (the pendulum axis: the angle),
+    Heartbeat and Set_Axis_State (motor axis); a sample is a Set_Input_Torque. moteus: COMMAND
+    (the position command; in lockstep it carries the query), REPLY (the servo's); a sample is
+    a COMMAND. Every protocol also names its set-point and measurement frames "setpoint" and
+    "measurement", so one fault can be written for every actuator."""
+    frames = _wire_frames(config, lockstep)
+    setpoint, measurement = _ALIASED[config.kind.value]
+    frames.names.update(setpoint=frames.names[setpoint], measurement=frames.names[measurement])
+    return frames
+
+
+def _wire_frames(config: ActuatorConfig, lockstep: bool) -> WireFrames:
+    kind = config.kind
+    if kind is ActuatorKind.BENCH:
         from hil.protocol import COMMAND_ID
-        return COMMAND_ID
-    if config.kind is ActuatorKind.CIA402:
-        from hil.drives.cia402.profile import RPDO_BASE
-        return RPDO_BASE[0] + config.node_id
-    if config.kind is ActuatorKind.ODRIVE:
+        from hil.protocol.codec import DATABASE
+        from hil.protocol import FRAME_IDS
+        names = {DATABASE.get_message_by_frame_id(i).name: i for i in sorted(FRAME_IDS)}
+        return WireFrames(names, None, COMMAND_ID, True)
+    if kind is ActuatorKind.CIA402:
+        from hil.drives.cia402 import profile as CP
+        p = cia402_params(config)
+        d, e, m = p.drive_node_id, p.encoder_node_id, p.manager_node_id
+        names = {"SYNC": CP.SYNC_ID, "RPDO1": CP.RPDO_BASE[0] + d, "TPDO1": CP.TPDO_BASE[0] + d,
+                 "ENCODER_TPDO1": CP.TPDO_BASE[0] + e, "HEARTBEAT": CP.HEARTBEAT_BASE + m,
+                 "DRIVE_HEARTBEAT": CP.HEARTBEAT_BASE + d, "EMCY": CP.EMCY_BASE + d}
+        return WireFrames(names, CP.SYNC_ID, names["RPDO1"], False)
+    if kind is ActuatorKind.ODRIVE:
         from hil.drives.odrive.protocol import Cmd, arbitration_id
-        return arbitration_id(config.node_id, Cmd.SET_INPUT_TORQUE)
+        mo, en = config.node_id, config.encoder_node_id
+        names = {"Set_Input_Torque": arbitration_id(mo, Cmd.SET_INPUT_TORQUE),
+                 "Get_Encoder_Estimates": arbitration_id(en, Cmd.GET_ENCODER_ESTIMATES),
+                 "Heartbeat": arbitration_id(mo, Cmd.HEARTBEAT),
+                 "Set_Axis_State": arbitration_id(mo, Cmd.SET_AXIS_STATE)}
+        return WireFrames(names, names["Set_Input_Torque"], names["Set_Input_Torque"], False)
     from hil.drives.moteus.scaling import CLIENT_ID, servo_id_of
     from hil.transport import CAN_EFF_FLAG
-    return CAN_EFF_FLAG | CLIENT_ID << 8 | servo_id_of(config)
+    sid = servo_id_of(config)
+    command = CAN_EFF_FLAG | (0x8000 if lockstep else 0) | CLIENT_ID << 8 | sid
+    names = {"COMMAND": command, "REPLY": CAN_EFF_FLAG | sid << 8 | CLIENT_ID}
+    return WireFrames(names, command, command, False)
 
 
 def check_available(config: ActuatorConfig) -> None:

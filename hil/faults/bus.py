@@ -9,7 +9,11 @@ it) and to this node's receive queue.
 
 Position: in lockstep the sample index, read from the SENSOR.sample / COMMAND.cycle of the
 frames passing (so resends and heartbeats do not shift a fault); in real time the clock
-since the first COMMAND passed (the plant's time 0). Random choices (probability, jitter, which bits
+since the first COMMAND passed (the plant's time 0). The other actuators' protocols
+(``frames``: hil.drives.wire_frames) carry no sample index: there a lockstep sample is one
+frame of the protocol's pacing id (CiA 402's SYNC, ODrive's Set_Input_Torque, moteus' command;
+a frame re-sent after a loss counts again), and t = 0 is the first set-point; their payload is
+corrupted anywhere in its bytes (they have no CRC or counter to spare). Random choices (probability, jitter, which bits
 to flip) are counter-based draws keyed by (seed, fault, position, occurrence), so a lockstep
 run is reproducible whatever else crossed the wrapper. Every fault reports its first frame
 and a summary through ``on_event(kind, message, position)`` (the recorder's event channel).
@@ -21,6 +25,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from hil.clock import MONOTONIC, Clock
+from hil.drives import ActuatorConfig, WireFrames, wire_frames
 from hil.faults.spec import BUS_KINDS, FaultKind, FaultSpec
 from hil.protocol import COMMAND_ID, DATA_IDS, SENSOR_ID, Command, Mode, Sensor
 from hil.protocol import encode_command, encode_sensor
@@ -45,6 +50,7 @@ class _Active:
 
     index: int
     spec: FaultSpec
+    frame_id: int                  # the target's arbitration id (babble: unused)
     start: int
     end: int | None
     affected: int = 0
@@ -65,8 +71,10 @@ class FaultyTransport:
 
     def __init__(self, inner: FrameTransport, faults: Sequence[FaultSpec], *, lockstep: bool,
                  period_ns: int, seed: int = 0, clock: Clock = MONOTONIC,
-                 on_event: EventHook | None = None, node: str = "") -> None:
+                 on_event: EventHook | None = None, node: str = "",
+                 frames: WireFrames | None = None) -> None:
         self.inner = inner
+        self.frames = frames if frames is not None else wire_frames(ActuatorConfig(), lockstep)
         self.name = inner.name
         self.stats: TransportStats = inner.stats
         self.clock = clock
@@ -74,7 +82,8 @@ class FaultyTransport:
         self.seed = seed
         self.node = node
         self.on_event = on_event
-        self.faults = [_Active(i, f, *f.window(period_ns, lockstep))
+        names = self.frames.names
+        self.faults = [_Active(i, f, names.get(f.target, -1), *f.window(period_ns, lockstep))
                        for i, f in enumerate(faults) if f.kind in BUS_KINDS]
         self._sample = -1
         self._origin_ns: int | None = None
@@ -85,7 +94,19 @@ class FaultyTransport:
         self.injected = 0
 
     # ---------------------------------------------------------------- position
+    @property
+    def bus(self) -> object:
+        """The python-can bus underneath (the canopen library sends and schedules on it)."""
+        return getattr(self.inner, "bus", None)
+
     def _observe(self, arbitration_id: int, data: bytes, now: int) -> None:
+        fr = self.frames
+        if fr.pacing_id is not None:
+            if arbitration_id == fr.pacing_id:
+                self._sample += 1
+            if self._origin_ns is None and arbitration_id == fr.origin_id:
+                self._origin_ns = now
+            return
         if arbitration_id in POSITION_IDS and len(data) == 8:
             s = data[6] | data[7] << 8
             if self._sample < 0:
@@ -132,7 +153,7 @@ class FaultyTransport:
                         self._hit(a, pos)
                         self._inject(spec.frame_id, bytes(8), now)
                 continue
-            if arbitration_id != spec.frame_id_target:
+            if arbitration_id != a.frame_id:
                 continue
             if kind is FaultKind.SKIP_COUNTER and a.counter_offset:
                 out = [(i, self._shift_counter(i, d, a.counter_offset), t) for i, d, t in out]
@@ -190,7 +211,8 @@ class FaultyTransport:
     def _corrupt(self, a: _Active, pos: int, arbitration_id: int, data: bytes) -> bytes:
         b = bytearray(data)
         f = a.spec.field
-        lo, n = {"payload": (16, 48), "crc": (0, 8), "counter": (8, 4)}[f]
+        lo, n = {"payload": (16, 48), "crc": (0, 8), "counter": (8, 4)}[f] if self.frames.e2e \
+            else (0, 8 * len(data))
         bits: list[int] = []
         j = 0
         while len(bits) < a.spec.bits:       # distinct bits, drawn deterministically

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
 
+from hil.drives import ALIASES, WIRE_NAMES
 from hil.errors import ConfigError
 from hil.protocol import FRAME_IDS
 from hil.protocol.codec import DATABASE
@@ -54,6 +55,8 @@ BUS_KINDS = frozenset({FaultKind.DROP, FaultKind.DELAY, FaultKind.DUPLICATE, Fau
 PROCESS_KINDS = frozenset({FaultKind.BUS_DOWN, FaultKind.NODE_STOP, FaultKind.NODE_KILL})
 PLANT_KINDS = frozenset(FaultKind) - BUS_KINDS - PROCESS_KINDS
 FRAME_NAMES = {DATABASE.get_message_by_frame_id(i).name: i for i in sorted(FRAME_IDS)}
+TARGETS = {k: (*v, *ALIASES) for k, v in {"bench": tuple(FRAME_NAMES), **WIRE_NAMES}.items()}
+E2E_KINDS = frozenset({FaultKind.STALE_COUNTER, FaultKind.SKIP_COUNTER, FaultKind.SPOOF})
 NODES = ("controller", "plant")
 CORRUPT_FIELDS = ("payload", "crc", "counter")
 
@@ -108,11 +111,6 @@ class FaultSpec:
     value: float = 0.0
     frames_per_sample: int = 3
     frame_id: int = 0
-
-    @property
-    def frame_id_target(self) -> int:
-        """The arbitration id of the target frame (bus faults)."""
-        return FRAME_NAMES[self.target]
 
     @property
     def timed(self) -> bool:
@@ -234,8 +232,9 @@ def _validate(f: FaultSpec, key: str) -> None:
         raise bad("probability", "must be in (0, 1]")
     kind = f.kind
     if kind in BUS_KINDS and kind is not FaultKind.BABBLE:
-        if f.target not in FRAME_NAMES:
-            raise bad("target", f"must be a frame of the bench protocol ({', '.join(FRAME_NAMES)})")
+        if not any(f.target in names for names in TARGETS.values()):
+            raise bad("target", "must be a frame of the actuator's protocol ("
+                      + "; ".join(f"{k}: {', '.join(v)}" for k, v in TARGETS.items()) + ")")
     elif kind is FaultKind.PARAMETER_JUMP:
         if f.target not in ("m", "l"):
             raise bad("target", "must be 'm' or 'l' (the parameter that jumps)")
@@ -295,14 +294,20 @@ def plant_faults(faults: tuple[FaultSpec, ...], period_s: float, seed: int = 0) 
 
 
 def check_faults_fit(faults: tuple[FaultSpec, ...] | list[FaultSpec], actuator: Any, key: str = "fault") -> None:
-    """ConfigError (before anything runs) for a bus fault on an actuator that does not speak the
-    bench protocol: bus faults name the bench's frames (SENSOR, COMMAND, ...), which a CiA 402,
-    ODrive or moteus bus never carries, so the fault would silently never fire."""
+    """ConfigError (before anything runs) for a bus fault that the actuator's protocol cannot
+    carry: a target that is not one of its frames (it would silently never fire), or a fault on
+    the bench's AUTOSAR E2E (the CRC or counter fields, stale / skipped counters, a spoof that
+    forges a valid CRC and counter) on a protocol without it."""
     kind = str(getattr(actuator, "value", actuator))
-    if kind == "bench":
-        return
+    names = TARGETS[kind]
     for i, f in enumerate(faults):
-        if f.kind in BUS_KINDS:
-            raise ConfigError(f"{key}[{i}].kind {f.kind.value} acts on a frame of the bench protocol "
-                              f"({f.target}); actuator.kind {kind!r} speaks its own protocol, where "
-                              "this build injects plant faults (and, in real time, process faults) only")
+        if f.kind not in BUS_KINDS or f.kind is FaultKind.BABBLE:
+            continue
+        if f.target not in names:
+            raise ConfigError(f"{key}[{i}].target {f.target!r} is not a frame of actuator.kind "
+                              f"{kind!r} (its frames: {', '.join(names)})")
+        if kind != "bench" and (f.kind in E2E_KINDS or (f.kind is FaultKind.CORRUPT and f.field != "payload")):
+            what = f"field {f.field}" if f.kind is FaultKind.CORRUPT else f"kind {f.kind.value}"
+            raise ConfigError(f"{key}[{i}] ({f.kind.value} {f.target}): {what} acts on the bench "
+                              f"protocol's E2E (CRC and counter); actuator.kind {kind!r} has none "
+                              "(corrupt its payload instead)")

@@ -628,7 +628,7 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
         # out the frames that a busy machine delivered late: in the UML guest, arrival stamps of
         # some frames lag by several hundred microseconds). When a stream goes silent for longer
         # than the sensor timeout the lock starts again: the loop would stop on that silence.
-        hold = tuple(drive.hold())            # sent once a period until the loop starts
+        keep_fed = tuple(drive.hold())        # sent once a period until the loop starts
         next_hold = 0
         lock: list[tuple[int, int]] = []      # (sample, arrival)
         lock_until: int | None = None
@@ -675,15 +675,15 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
                 drive.resync()
             if beat.due(now, False):
                 send_all(send, node.status_frames(), now + period_ns)
-            if hold and now >= next_hold:          # an armed actuator's watchdog stays fed
-                send_all(send, hold, now + period_ns)
+            if keep_fed and now >= next_hold:      # an armed actuator's watchdog stays fed
+                send_all(send, keep_fed, now + period_ns)
                 next_hold = now + period_ns
             if lock_until is None:
                 until = min(beat.next_ns, give_up)
             else:
                 silent = 2 * period_ns if answers_commands() else broken_ns + 1
                 until = min(beat.next_ns, lock_until, lock[-1][1] + silent)
-            if hold:
+            if keep_fed:
                 until = min(until, next_hold)
             rx = recv(max(until - now, 0) * 1e-9)
             if rx is not None:

@@ -1,6 +1,6 @@
 """One real-time campaign case on SocketCAN: ``hil emulate`` and ``hil control`` as two processes
 (hil.bench.run_pair), the case's faults positioned by time since the first set-point frame (the
-bench's COMMAND, or the actuator protocol's: hil.drives.setpoint_id).
+bench's COMMAND, or the actuator protocol's: hil.drives.wire_frames).
 
 Bus and plant faults go to the emulator in the scenario file written for the case (it applies
 them to its own traffic, hil.faults.bus); process and interface faults are applied here, by
@@ -86,7 +86,7 @@ def fault_entry(f: FaultSpec) -> dict[str, Any]:
 class Monitor:
     """Listens on the case's bus: the first set-point frame (t = 0), and on the bench protocol the
     first fault each node reports, the last status of each and frames per id (stamps on the
-    monotonic clock). Other protocols: t = 0 only (hil.drives.setpoint_id); the nodes' own
+    monotonic clock). Other protocols: t = 0 only (hil.drives.wire_frames); the nodes' own
     reports are the evidence of their states (a killed node's last state is not read off the bus)."""
 
     bus: str
@@ -122,14 +122,14 @@ class Monitor:
         import socket
         import struct
 
-        from hil.drives import ActuatorConfig, ActuatorKind, setpoint_id
+        from hil.drives import ActuatorConfig, ActuatorKind, wire_frames
         from hil.protocol import CONTROLLER_STATUS_ID, PLANT_STATUS_ID, Heartbeat, decode
         from hil.transport import CAN_EFF_FLAG, open_bus, parse_bus
 
         cfg = self.actuator or ActuatorConfig()
         bench = cfg.kind is ActuatorKind.BENCH
         fd = cfg.kind is ActuatorKind.MOTEUS
-        start_id = setpoint_id(cfg)
+        start_id = wire_frames(cfg, lockstep=False).origin_id
         names = {start_id: "COMMAND" if bench else "setpoint"}
         if bench:
             names.update({PLANT_STATUS_ID: "PLANT_STATUS", CONTROLLER_STATUS_ID: "CONTROLLER_STATUS"})

@@ -19,7 +19,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -166,7 +166,7 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
         return transport.send(can_id, bytes(data), now_ns() + budget)
 
     import canopen
-    net = canopen.Network(_SendsThrough(getattr(transport, "bus", None), send))
+    net = canopen.Network(cast(Any, _SendsThrough(getattr(transport, "bus", None), send)))
     axis = EmulatedAxis(send, emulation, x0, cia, network=net)
     axis.strict_sync = params.lockstep
     run.axis = axis
