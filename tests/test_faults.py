@@ -141,6 +141,10 @@ def test_bus_faults_name_the_frames_of_the_actuators_own_protocol(kind: str, own
     doc["fault"][1] = {"kind": "skip_counter", "target": own, "start_sample": 10}
     with pytest.raises(ConfigError, match=r"kind skip_counter acts on the bench protocol's E2E"):
         scenario_from_document(doc)
+    doc["fault"][1] = {"kind": "spoof", "target": "measurement", "start_sample": 10, "value": 1.0}
+    with pytest.raises(ConfigError, match=rf"target 'measurement': a spoof on actuator.kind '{kind}' "
+                                          r"forges .*setpoint only"):
+        scenario_from_document(doc)
     doc["fault"][1] = {"kind": "corrupt", "target": own, "start_sample": 10}
     assert scenario_from_document(doc).faults[1].target == own
     doc["actuator"] = {"kind": "bench"}

@@ -405,6 +405,10 @@ class WireFrames(NamedTuple):
                                  # the bench's frames carry their sample index)
     origin_id: int               # real time: t = 0 is the first frame of this id (the set-point)
     e2e: bool                    # CRC and counter in the payload (the bench's AUTOSAR E2E)
+    forge: Callable[[int, bytes, float], bytes]   # (id, the real frame's data, value) -> what a
+                                 # spoofer sends ahead of it: value a force [N] in a set-point, an
+                                 # angle [rad] in the bench's SENSOR
+    spoofable: frozenset[int]    # the ids forge() can write
 
 
 # the targets a bus fault may name, per protocol, besides "setpoint" and "measurement" (every
@@ -441,8 +445,10 @@ def _wire_frames(config: ActuatorConfig, lockstep: bool) -> WireFrames:
         from hil.protocol import COMMAND_ID
         from hil.protocol.codec import DATABASE
         from hil.protocol import FRAME_IDS
+        from hil.drives.bench import forge_bench
+        from hil.protocol import SENSOR_ID
         names = {DATABASE.get_message_by_frame_id(i).name: i for i in sorted(FRAME_IDS)}
-        return WireFrames(names, None, COMMAND_ID, True)
+        return WireFrames(names, None, COMMAND_ID, True, forge_bench, frozenset({COMMAND_ID, SENSOR_ID}))
     if kind is ActuatorKind.CIA402:
         from hil.drives.cia402 import profile as CP
         p = cia402_params(config)
@@ -450,21 +456,35 @@ def _wire_frames(config: ActuatorConfig, lockstep: bool) -> WireFrames:
         names = {"SYNC": CP.SYNC_ID, "RPDO1": CP.RPDO_BASE[0] + d, "TPDO1": CP.TPDO_BASE[0] + d,
                  "ENCODER_TPDO1": CP.TPDO_BASE[0] + e, "HEARTBEAT": CP.HEARTBEAT_BASE + m,
                  "DRIVE_HEARTBEAT": CP.HEARTBEAT_BASE + d, "EMCY": CP.EMCY_BASE + d}
-        return WireFrames(names, CP.SYNC_ID, names["RPDO1"], False)
+        from hil.drives.cia402.scaling import force_to_permille
+
+        def forge_rpdo(aid: int, real: bytes, force_n: float) -> bytes:   # its controlword, the torque
+            permille, _ = force_to_permille(force_n, p.rated_torque_mnm, p.max_torque_permille, p)
+            return real[:2] + permille.to_bytes(2, "little", signed=True) + real[4:]
+        return WireFrames(names, CP.SYNC_ID, names["RPDO1"], False, forge_rpdo, frozenset({names["RPDO1"]}))
     if kind is ActuatorKind.ODRIVE:
-        from hil.drives.odrive.protocol import Cmd, arbitration_id
+        from hil.drives.odrive.protocol import Cmd, arbitration_id, encode
         mo, en = config.node_id, config.encoder_node_id
         names = {"Set_Input_Torque": arbitration_id(mo, Cmd.SET_INPUT_TORQUE),
                  "Get_Encoder_Estimates": arbitration_id(en, Cmd.GET_ENCODER_ESTIMATES),
                  "Heartbeat": arbitration_id(mo, Cmd.HEARTBEAT),
                  "Set_Axis_State": arbitration_id(mo, Cmd.SET_AXIS_STATE)}
-        return WireFrames(names, names["Set_Input_Torque"], names["Set_Input_Torque"], False)
+        torque = names["Set_Input_Torque"]
+
+        def forge_torque(aid: int, real: bytes, force_n: float) -> bytes:
+            return encode(mo, Cmd.SET_INPUT_TORQUE, Input_Torque=config.torque_nm(force_n))[1]
+        return WireFrames(names, torque, torque, False, forge_torque, frozenset({torque}))
     from hil.drives.moteus.scaling import CLIENT_ID, servo_id_of
     from hil.transport import CAN_EFF_FLAG
     sid = servo_id_of(config)
     command = CAN_EFF_FLAG | (0x8000 if lockstep else 0) | CLIENT_ID << 8 | sid
     names = {"COMMAND": command, "REPLY": CAN_EFF_FLAG | sid << 8 | CLIENT_ID}
-    return WireFrames(names, command, command, False)
+
+    def forge_command(aid: int, real: bytes, force_n: float) -> bytes:
+        from hil.drives.moteus.drive import MoteusDrive
+        period_s = 0.001                 # any whole millisecond: the command carries no time
+        return MoteusDrive(config, period_s, lockstep=lockstep).setpoint(force_n, 0)[0][1]
+    return WireFrames(names, command, command, False, forge_command, frozenset({command}))
 
 
 def check_available(config: ActuatorConfig) -> None:

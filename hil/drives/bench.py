@@ -389,3 +389,13 @@ class BenchEmulator:
 
     def truth_frames(self, x: tuple[float, float]) -> Sequence[Frame]:
         return (self.truth_frame(x),)
+
+
+def forge_bench(arbitration_id: int, real: bytes, value: float) -> bytes:
+    """What a third node that sniffed the bus sends ahead of a real COMMAND or SENSOR: the same
+    sample and the counter the real sender is about to use, with ``value`` in it (a force, or an
+    angle): E2E cannot tell it from the real one."""
+    sample, counter = real[6] | real[7] << 8, real[1] & 0xF
+    if arbitration_id == COMMAND_ID:
+        return encode_command(Command(value, Mode.RUN, sample, counter)).data
+    return encode_sensor(Sensor(value, sample, counter)).data

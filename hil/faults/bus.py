@@ -27,8 +27,7 @@ from dataclasses import dataclass, field
 from hil.clock import MONOTONIC, Clock
 from hil.drives import ActuatorConfig, WireFrames, wire_frames
 from hil.faults.spec import BUS_KINDS, FaultKind, FaultSpec
-from hil.protocol import COMMAND_ID, DATA_IDS, SENSOR_ID, Command, Mode, Sensor
-from hil.protocol import encode_command, encode_sensor
+from hil.protocol import COMMAND_ID, DATA_IDS, SENSOR_ID
 from hil.protocol.codec import profile2_crc
 from hil.transport import FrameTransport, RxFrame, TransportStats
 from plant_emulator.faults import uniform
@@ -200,7 +199,7 @@ class FaultyTransport:
                 out = [(i, self._shift_counter(i, d, spec.skip), t) for i, d, t in out]
             elif kind is FaultKind.SPOOF:
                 self._hit(a, pos)
-                self._inject(arbitration_id, self._forge(arbitration_id, data, spec.value), now)
+                self._inject(arbitration_id, self.frames.forge(arbitration_id, data, spec.value), now)
         # a frame held for reordering whose partner never came goes out late
         for key, (i, d, due) in list(self._held.items()):
             if now >= due and key[0] == direction:
@@ -232,14 +231,6 @@ class FaultyTransport:
 
     def _shift_counter(self, arbitration_id: int, data: bytes, by: int) -> bytes:
         return self._set_counter(arbitration_id, data, (data[1] & 0xF) + by)
-
-    def _forge(self, arbitration_id: int, real: bytes, value: float) -> bytes:
-        """What a third node that sniffed the bus sends ahead of the real frame: the same
-        sample and the counter the real sender is about to use, with ``value`` in it."""
-        sample, counter = real[6] | real[7] << 8, real[1] & 0xF
-        if arbitration_id == COMMAND_ID:
-            return encode_command(Command(value, Mode.RUN, sample, counter)).data
-        return encode_sensor(Sensor(value, sample, counter)).data
 
     def _inject(self, arbitration_id: int, data: bytes, now: int) -> None:
         """A third node's frame: on the bus, and in this node's receive queue first."""

@@ -56,7 +56,7 @@ PROCESS_KINDS = frozenset({FaultKind.BUS_DOWN, FaultKind.NODE_STOP, FaultKind.NO
 PLANT_KINDS = frozenset(FaultKind) - BUS_KINDS - PROCESS_KINDS
 FRAME_NAMES = {DATABASE.get_message_by_frame_id(i).name: i for i in sorted(FRAME_IDS)}
 TARGETS = {k: (*v, *ALIASES) for k, v in {"bench": tuple(FRAME_NAMES), **WIRE_NAMES}.items()}
-E2E_KINDS = frozenset({FaultKind.STALE_COUNTER, FaultKind.SKIP_COUNTER, FaultKind.SPOOF})
+E2E_KINDS = frozenset({FaultKind.STALE_COUNTER, FaultKind.SKIP_COUNTER})
 NODES = ("controller", "plant")
 CORRUPT_FIELDS = ("payload", "crc", "counter")
 
@@ -295,11 +295,13 @@ def plant_faults(faults: tuple[FaultSpec, ...], period_s: float, seed: int = 0) 
 
 def check_faults_fit(faults: tuple[FaultSpec, ...] | list[FaultSpec], actuator: Any, key: str = "fault") -> None:
     """ConfigError (before anything runs) for a bus fault that the actuator's protocol cannot
-    carry: a target that is not one of its frames (it would silently never fire), or a fault on
-    the bench's AUTOSAR E2E (the CRC or counter fields, stale / skipped counters, a spoof that
-    forges a valid CRC and counter) on a protocol without it."""
+    carry: a target that is not one of its frames (it would silently never fire), a fault on the
+    bench's AUTOSAR E2E (the CRC or counter fields, stale / skipped counters) on a protocol
+    without it, or a spoof of a frame the protocol's spoofer cannot write (hil.drives.wire_frames)."""
+    from hil.drives import ActuatorConfig, ActuatorKind, wire_frames
     kind = str(getattr(actuator, "value", actuator))
     names = TARGETS[kind]
+    frames = wire_frames(ActuatorConfig(kind=ActuatorKind(kind)), lockstep=True)
     for i, f in enumerate(faults):
         if f.kind not in BUS_KINDS or f.kind is FaultKind.BABBLE:
             continue
@@ -311,3 +313,7 @@ def check_faults_fit(faults: tuple[FaultSpec, ...] | list[FaultSpec], actuator: 
             raise ConfigError(f"{key}[{i}] ({f.kind.value} {f.target}): {what} acts on the bench "
                               f"protocol's E2E (CRC and counter); actuator.kind {kind!r} has none "
                               "(corrupt its payload instead)")
+        if f.kind is FaultKind.SPOOF and frames.names[f.target] not in frames.spoofable:
+            can = [n for n, i in frames.names.items() if i in frames.spoofable]
+            raise ConfigError(f"{key}[{i}].target {f.target!r}: a spoof on actuator.kind {kind!r} "
+                              f"forges {', '.join(can)} only")
