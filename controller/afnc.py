@@ -73,10 +73,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from math import exp
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
-from scipy.linalg.blas import dger
 
 from controller.fwn import evaluate
 from controller.model_file import Model
@@ -213,6 +212,18 @@ BLAS_MAX = 72   # up to 12 rules: BLAS gemv/ger, single-threaded at this size (O
                 # other CPU is busy); above it numpy's own loops, which never start threads
 
 
+_DGER: Any = None     # scipy.linalg.blas.dger, imported at the first update (a process that only
+                      # loads scenarios, e.g. the plant emulator, never pays SciPy's import)
+
+
+def _dger() -> Any:
+    global _DGER
+    if _DGER is None:
+        from scipy.linalg.blas import dger
+        _DGER = dger
+    return _DGER
+
+
 def _rls_gain_and_covariance(P: np.ndarray, psi: np.ndarray, forgetting: float,
                              lam: float) -> tuple[np.ndarray, np.ndarray]:
     """K = P psi / (forgetting + psi^T P psi) and P' = (P - K (P psi)^T) / lam, P' a fresh array."""
@@ -221,8 +232,8 @@ def _rls_gain_and_covariance(P: np.ndarray, psi: np.ndarray, forgetting: float,
     K = Pp / (forgetting + float(psi @ Pp))
     if n <= BLAS_MAX:   # one rank-1 update on a fresh Fortran-order copy
         if lam == 1.0:
-            return K, dger(-1.0, K, Pp, a=P)
-        return K, dger(-1.0 / lam, K, Pp, a=P * (1.0 / lam), overwrite_a=True)
+            return K, (_DGER or _dger())(-1.0, K, Pp, a=P)
+        return K, (_DGER or _dger())(-1.0 / lam, K, Pp, a=P * (1.0 / lam), overwrite_a=True)
     new_P = P - np.multiply.outer(K, Pp)
     if lam != 1.0:
         new_P *= 1.0 / lam

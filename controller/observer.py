@@ -27,7 +27,6 @@ from enum import Enum
 from operator import mul
 
 import numpy as np
-import scipy.linalg
 
 from controller.protocol import G_PROJECTED, NUMERICAL, SATURATED, THETA_BOUNDED
 from controller.riccati import chain, companion_gain, solve_riccati
@@ -122,6 +121,7 @@ def design_observer(controller_poles: tuple[float, ...], observer_poles: tuple[f
     M[:n, :n] = A_LC
     M[:n, n] = B[:, 0]
     M[:n, n + 1] = L[:, 0]
+    import scipy.linalg    # design time only: a process that never designs (the emulator) skips it
     E = scipy.linalg.expm(M * dt)
     return ObserverDesign(
         n=n, period_s=dt, k=k, L=tuple(float(v) for v in L[:, 0]),
@@ -205,6 +205,7 @@ def tracking_lyapunov(controller_poles: tuple[float, ...], q: tuple[float, ...])
     A, B, _ = chain(n)
     k = companion_gain(controller_poles)[::-1]
     lam = A - B @ k[None, :]
+    import scipy.linalg
     Pc = scipy.linalg.solve_continuous_lyapunov(lam.T, -np.diag(q))
     Pc = (Pc + Pc.T) / 2
     if not np.all(np.linalg.eigvalsh(Pc) > 0):  # pragma: no cover - Lambda is Hurwitz by construction

@@ -10,7 +10,6 @@ every solution is checked: residual, symmetry, positive eigenvalues.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 from controller.errors import ConfigError
 
@@ -53,6 +52,7 @@ def solve_riccati(A_LC: np.ndarray, B: np.ndarray, Q: np.ndarray, r: float, rho:
     if not np.all(q_eig > 0):
         raise ConfigError(f"q must give a positive definite Q, eigenvalues {q_eig.tolist()}")
     weight = 2.0 / r - 1.0 / rho**2
+    import scipy.linalg    # design time only (SciPy takes ~1 s to import in the guest)
     P = scipy.linalg.solve_continuous_are(A_LC, B, Q, np.array([[1.0 / weight]]))
     residual = A_LC.T @ P + P @ A_LC + Q - weight * P @ B @ B.T @ P
     rel = float(np.max(np.abs(residual)) / max(1.0, float(np.max(np.abs(Q)))))
