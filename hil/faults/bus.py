@@ -13,10 +13,11 @@ since the first COMMAND passed (the plant's time 0). The other actuators' protoc
 (``frames``: hil.drives.wire_frames) carry no sample index: there a lockstep sample is one
 frame of the protocol's pacing id (CiA 402's SYNC, ODrive's Set_Input_Torque, moteus' command;
 a frame re-sent after a loss counts again), and t = 0 is the first set-point; their payload is
-corrupted anywhere in its bytes (they have no CRC or counter to spare). Random choices (probability, jitter, which bits
-to flip) are counter-based draws keyed by (seed, fault, position, occurrence), so a lockstep
-run is reproducible whatever else crossed the wrapper. Every fault reports its first frame
-and a summary through ``on_event(kind, message, position)`` (the recorder's event channel).
+corrupted anywhere in its bytes (they have no CRC or counter to spare). Random choices
+(probability, jitter, which bits to flip) are counter-based draws keyed by (seed, fault,
+position, occurrence), so a lockstep run is reproducible whatever else crossed the wrapper.
+Every fault reports its first frame and a summary through ``on_event(kind, message,
+position)`` (the recorder's event channel).
 """
 
 from __future__ import annotations
