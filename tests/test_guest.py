@@ -131,3 +131,23 @@ def test_run_in_guest_env_and_status() -> None:
     code = "import os, sys; sys.exit(0 if os.environ.get('HIL_GUEST_TEST_VALUE') == '42' else 7)"
     assert run_in_guest([sys.executable, "-c", code], env=env) == 0
     assert run_in_guest(["sh", "-c", "exit 5"]) == 5
+
+
+def test_a_long_study_in_the_guest_gets_a_timeout_that_covers_it(monkeypatch: pytest.MonkeyPatch,
+                                                                 tmp_path: Path) -> None:
+    """hil soak / hil jitter re-run in the guest: its timeout (HIL_UML_TIMEOUT, default 1800 s)
+    killed a 1 h soak half-way; it is now the run's length plus a margin, unless the user set it."""
+    import hil.guest
+    from hil.commands import _study
+
+    seen: list[dict[str, str]] = []
+    monkeypatch.setattr(hil.guest, "run_in_guest", lambda argv, env=None: seen.append(dict(env or {})) or 0)
+    monkeypatch.setattr(hil.guest, "in_guest", lambda: False)
+    monkeypatch.delenv("HIL_UML_TIMEOUT", raising=False)
+    assert _study.run_elsewhere("soak", ["part-a"], "guest", lambda s: None, tmp_path, 3600.0) == 0
+    assert int(seen[-1]["HIL_UML_TIMEOUT"]) == 3600 + _study.GUEST_MARGIN_S
+    assert _study.run_elsewhere("soak", ["part-a"], "guest", lambda s: None, tmp_path, 10.0) == 0
+    assert seen[-1]["HIL_UML_TIMEOUT"] == "1800"          # never below the default
+    monkeypatch.setenv("HIL_UML_TIMEOUT", "99")
+    assert _study.run_elsewhere("soak", ["part-a"], "guest", lambda s: None, tmp_path, 3600.0) == 0
+    assert seen[-1]["HIL_UML_TIMEOUT"] == "99"            # the user's setting wins

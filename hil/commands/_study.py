@@ -149,9 +149,14 @@ def needs_fallback(bus: str) -> bool:
     return bus.strip() == AUTO and not vcan_present() and not os.environ.get(ENV_BUS)
 
 
+GUEST_MARGIN_S = 900          # boot, start-up, the report and its plots, on a slow guest
+
+
 def run_elsewhere(prog: str, argv: Sequence[str], fallback: str, info: Any,
-                  out_dir: Path | None) -> int:
-    """Re-run ``hil PROG argv`` in the guest, else a private network namespace."""
+                  out_dir: Path | None, run_s: float) -> int:
+    """Re-run ``hil PROG argv`` in the guest, else a private network namespace. ``run_s``: how
+    long the run itself takes; the guest's timeout (HIL_UML_TIMEOUT, unless set) is that plus
+    GUEST_MARGIN_S (its default of 1800 s killed a 1 h soak half-way)."""
     from hil.bench import MULTICAST_BUS
 
     from hil.guest import in_guest
@@ -168,6 +173,7 @@ def run_elsewhere(prog: str, argv: Sequence[str], fallback: str, info: Any,
             info(f"hil {prog}: this kernel has no SocketCAN vcan0: re-running inside the "
                  "project's User-Mode-Linux guest (hil/guest/vcan-guest), which has one")
             env = dict(os.environ, HIL_STUDY_VIA="guest", MPLCONFIGDIR="/tmp/hil-mpl")
+            env.setdefault("HIL_UML_TIMEOUT", str(max(1800, round(run_s + GUEST_MARGIN_S))))
             if os.geteuid() == 0:
                 try:
                     os.nice(-10)   # the guest is a host process: let the host serve it first

@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
             return run_elsewhere("jitter", [*common_argv(args), "--seconds", repr(args.seconds),
                                             *(["--stages", args.stages] if args.stages else []),
                                             *([] if args.out else ["--out", str(out.resolve())])],
-                                 args.fallback, info, out.resolve())
+                                 args.fallback, info, out.resolve(), len(stages) * args.seconds)
         choice = resolve_bus(args.bus)
         if choice.spec.interface == "virtual":
             raise ConfigError("--bus virtual:...: python-can's virtual bus works only inside one "

@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.out:
             extra += ["--out", str(out.resolve())]
         return run_elsewhere("soak", [*common_argv(args), *extra], args.fallback, info,
-                             out.resolve())
+                             out.resolve(), seconds)
     choice = resolve_bus(args.bus)
     if choice.spec.interface == "virtual":
         raise ConfigError("--bus virtual:...: python-can's virtual bus works only inside one "
