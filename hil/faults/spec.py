@@ -300,8 +300,8 @@ def check_faults_fit(faults: tuple[FaultSpec, ...] | list[FaultSpec], actuator: 
     without it, or a spoof of a frame the protocol's spoofer cannot write (hil.drives.wire_frames)."""
     from hil.drives import ActuatorConfig, ActuatorKind, wire_frames
     kind = str(getattr(actuator, "value", actuator))
-    names = TARGETS[kind]
     frames = wire_frames(ActuatorConfig(kind=ActuatorKind(kind)), lockstep=True)
+    names = frames.names
     for i, f in enumerate(faults):
         if f.kind not in BUS_KINDS or f.kind is FaultKind.BABBLE:
             continue
