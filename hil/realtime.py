@@ -19,8 +19,9 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import gc
-import os
 import functools
+import os
+import sys
 from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -141,6 +142,10 @@ class RtOptions:
 
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
+# A thread that wants the GIL waits this long before it asks the holder to drop it (CPython's
+# default is 5 ms): a real-time loop that wakes while its log writer thread runs Python code
+# would otherwise start its cycle up to 5 ms late, whatever its SCHED_FIFO priority.
+RT_SWITCH_INTERVAL_S = 100e-6
 
 
 def _mlockall() -> None:
@@ -174,6 +179,7 @@ def apply_rt(opts: RtOptions) -> list[str]:
                 f"--rt-priority {opts.priority}: the OS refused SCHED_FIFO ({e.strerror}); run "
                 "as root, grant CAP_SYS_NICE, or raise RLIMIT_RTPRIO (ulimit -r)") from None
         done.append(f"SCHED_FIFO priority {opts.priority}")
+        sys.setswitchinterval(RT_SWITCH_INTERVAL_S)
     return done
 
 

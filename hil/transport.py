@@ -41,6 +41,7 @@ from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
 import can
+from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
 from hil.clock import MONOTONIC, Clock, MonotonicClock, wall_minus_monotonic_ns
 from hil.errors import TransportError
@@ -237,7 +238,7 @@ class CanTransport:
 
     def __init__(self, bus: can.BusABC, spec: BusSpec, *, clock: Clock = MONOTONIC,
                  echo_filter: bool = False, rcvbuf_bytes: int | None = None,
-                 fast_socketcan: bool = True, fd: bool = False, extended: bool = False) -> None:
+                 fast: bool = True, fd: bool = False, extended: bool = False) -> None:
         self.bus = bus
         self.spec = spec
         self.name = str(spec)
@@ -254,12 +255,21 @@ class CanTransport:
         if sock is not None and rcvbuf_bytes:
             self.rcvbuf_bytes = _raise_rcvbuf(sock, rcvbuf_bytes)
         self._closed = False
-        # SocketCAN fast path: python-can's send() and recv() each do a select() first, and a
-        # system call costs 10-40 us in the User-Mode-Linux guest. On a SocketcanBus we use its
-        # own socket directly: one non-blocking send, one non-blocking recvmsg per frame.
+        # Fast paths: python-can's recv() does a select() before each read and builds a checked
+        # Message (a system call costs 10-40 us in the User-Mode-Linux guest; the loops drain the
+        # socket every cycle). On a SocketcanBus we use its own socket directly: one non-blocking
+        # send, one non-blocking recvmsg per frame. On a UdpMulticastBus likewise, with
+        # python-can's own pack_message / unpack_message for its wire format.
         self._sock: socket.socket | None = None
-        if fast_socketcan and type(bus).__name__ == "SocketcanBus" and sock is not None:
+        self._udp: tuple[socket.socket, Any, int] | None = None
+        name = type(bus).__name__
+        if fast and sock is not None and name == "SocketcanBus":
             self._sock = sock
+        elif fast and sock is not None and name == "UdpMulticastBus":
+            mc = getattr(bus, "_multicast", None)
+            dest = getattr(mc, "_send_destination", None)
+            if dest is not None and getattr(mc, "timestamp_nanosecond", False):
+                self._udp = (sock, dest, int(getattr(mc, "max_buffer", 4096)))
 
     def describe(self) -> str:
         extra = f", SO_RCVBUF {self.rcvbuf_bytes} B" if self.rcvbuf_bytes else ""
@@ -291,10 +301,17 @@ class CanTransport:
             msg = can.Message(arbitration_id=arbitration_id & 0x1FFFFFFF, data=data,
                               is_extended_id=ext, is_fd=self.fd, bitrate_switch=self.fd,
                               check=False)
-            bus_send = self.bus.send
+            if self._udp is not None:
+                udp, dest, _size = self._udp
+                blob = pack_message(msg)
 
-            def attempt() -> None:
-                bus_send(msg)
+                def attempt() -> None:
+                    udp.sendto(blob, socket.MSG_DONTWAIT, dest)
+            else:
+                bus_send = self.bus.send
+
+                def attempt() -> None:
+                    bus_send(msg)
         while True:
             try:
                 attempt()
@@ -357,6 +374,8 @@ class CanTransport:
         stats = self.stats
         if self._sock is not None:
             return self._poll_socket(rx_ns)
+        if self._udp is not None:
+            return self._poll_udp(rx_ns)
         while True:
             try:
                 msg = self.bus.recv(0.0)
@@ -402,17 +421,42 @@ class CanTransport:
                 stats.rx_dropped["echo"] += 1
                 continue
             stats.rx_frames += 1
-            stamp = now
-            if self._real_clock:
-                for level, kind, value in anc:
-                    if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
-                        sec, nsec = TIMESPEC.unpack_from(value)
-                        t = sec * 1_000_000_000 + nsec - self._wall_offset_ns
-                        if -1_000_000 <= now - t < 10_000_000_000:
-                            stamp = t if t < now else now
-            return RxFrame(can_id, data, now, stamp, is_fd)
+            return RxFrame(can_id, data, now, self._stamp(anc, now), is_fd)
 
-    def _accept(self, msg: can.Message, now: int) -> RxFrame | None:
+    def _stamp(self, anc: list[tuple[int, int, bytes]], now: int) -> int:
+        """The SO_TIMESTAMPNS stamp of a recvmsg() on the monotonic clock (now when it has none
+        or it is not plausible)."""
+        if self._real_clock:
+            for level, kind, value in anc:
+                if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                    sec, nsec = TIMESPEC.unpack_from(value)
+                    t = sec * 1_000_000_000 + nsec - self._wall_offset_ns
+                    if -1_000_000 <= now - t < 10_000_000_000:
+                        return t if t < now else now
+        return now
+
+    def _poll_udp(self, now: int) -> RxFrame | None:
+        assert self._udp is not None
+        sock, _dest, size = self._udp
+        stats = self.stats
+        while True:
+            try:
+                blob, anc, _flags, _addr = sock.recvmsg(size, ANCILLARY_SIZE, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return None
+            except OSError as exc:
+                stats.rx_errors[_error_kind(exc)] += 1
+                return None
+            try:
+                msg = unpack_message(blob, check=True)
+            except Exception:  # noqa: BLE001 - not python-can's format: counted as python-can would
+                stats.rx_errors["CanOperationError"] += 1
+                continue
+            frame = self._accept(msg, now, self._stamp(anc, now))
+            if frame is not None:
+                return frame
+
+    def _accept(self, msg: can.Message, now: int, stamp: int | None = None) -> RxFrame | None:
         stats = self.stats
         if msg.is_error_frame:
             stats.rx_dropped["error"] += 1
@@ -429,6 +473,8 @@ class CanTransport:
                 stats.rx_dropped["echo"] += 1
                 return None
             stats.rx_frames += 1
+            if stamp is not None:
+                return RxFrame(can_id, data, now, stamp, bool(msg.is_fd))
             stamp = now
             if self._real_clock and msg.timestamp:
                 stamp = int(msg.timestamp * 1e9) - self._wall_offset_ns
@@ -442,27 +488,26 @@ class CanTransport:
     def recv(self, timeout_s: float | None) -> RxFrame | None:
         """The next data frame within timeout_s (None: wait forever, 0: poll)."""
         clock = self.clock
-        deadline = None if timeout_s is None else clock.now_ns() + int(max(timeout_s, 0.0) * 1e9)
         stats = self.stats
-        wait = timeout_s
-        sock = self._sock
-        if sock is not None:
+        sock = self._sock or (self._udp[0] if self._udp is not None else None)
+        if sock is not None:   # one clock read per wake (a system call in the UML guest)
+            fast_poll = self._poll_socket if self._sock is not None else self._poll_udp
+            now = clock.now_ns()
+            end = None if timeout_s is None else now + int(max(timeout_s, 0.0) * 1e9)
             while True:
-                frame = self._poll_socket(clock.now_ns())
+                frame = fast_poll(now)
                 if frame is not None:
                     return frame
-                if deadline is None:
-                    left_s: float | None = None
-                else:
-                    left = deadline - clock.now_ns()
-                    if left <= 0:
-                        return None
-                    left_s = left * 1e-9
+                if end is not None and end <= now:
+                    return None
                 try:
-                    select.select([sock], [], [], left_s)
+                    select.select([sock], [], [], None if end is None else (end - now) * 1e-9)
                 except (OSError, ValueError) as exc:
                     stats.rx_errors[_error_kind(exc)] += 1
                     return None
+                now = clock.now_ns()
+        deadline = None if timeout_s is None else clock.now_ns() + int(max(timeout_s, 0.0) * 1e9)
+        wait = timeout_s
         while True:
             try:
                 msg = self.bus.recv(wait)

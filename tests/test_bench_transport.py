@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import errno
+import json
 import os
+import shutil
+import subprocess
+import sys
 import threading
 from typing import Any
 
@@ -218,6 +222,18 @@ def test_refused_rt_settings_say_why_and_what_to_do(monkeypatch: pytest.MonkeyPa
         apply_rt(RtOptions(cpu=sorted(os.sched_getaffinity(0))[0]))
 
 
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root")
+def test_a_real_time_process_hands_the_gil_over_quickly() -> None:
+    """Under SCHED_FIFO the GIL switch interval drops from CPython's 5 ms to 0.1 ms (a loop
+    waking while its log writer thread holds the GIL would wait up to the interval)."""
+    code = ("import sys; from hil.realtime import RtOptions, apply_rt; a = sys.getswitchinterval(); "
+            "apply_rt(RtOptions(cpu=None)); b = sys.getswitchinterval(); apply_rt(RtOptions(priority=1)); "
+            "print(a, b, sys.getswitchinterval())")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert [float(x) for x in res.stdout.split()] == pytest.approx([0.005, 0.005, 100e-6], rel=0.01)
+
+
 def test_stats_us() -> None:
     s = stats_us([1000, 2000, 3000])
     assert s is not None and s["min"] == 1.0 and s["median"] == 2.0 and s["max"] == 3.0
@@ -244,3 +260,58 @@ def test_a_runner_ends_its_thread_at_an_ordinary_priority() -> None:
     th.start()
     th.join(10)
     assert seen == {"inside": os.SCHED_FIFO, "after": os.SCHED_OTHER}
+
+
+# ------------------------------------------------------------------------------- udp_multicast
+
+_UDP_SCRIPT = r'''
+import json, socket, time
+import can
+import hil.transport as tr
+spec = tr.parse_bus("udp_multicast:239.74.163.77")
+fast = tr.open_bus(spec)
+slow = tr.CanTransport(can.Bus(interface="udp_multicast", channel=spec.channel), spec,
+                       echo_filter=True, fast=False)
+raw = can.Bus(interface="udp_multicast", channel=spec.channel)
+out = {"fast_path": fast._udp is not None, "slow_path": slow._udp is not None}
+raw.send(can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=True))
+raw.send(can.Message(arbitration_id=0x100, is_remote_frame=True, dlc=8, is_extended_id=False))
+raw.send(can.Message(arbitration_id=0x100, is_error_frame=True, is_extended_id=False))
+junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+junk.sendto(b"not msgpack", (spec.channel, raw._multicast.port))
+raw.send(can.Message(arbitration_id=0x101, data=b"\x01" * 8, is_extended_id=False))
+assert fast.send(0x102, b"\x02" * 8) and slow.send(0x103, b"\x03" * 4)
+time.sleep(0.2)
+for name, t in (("fast", fast), ("slow", slow)):
+    now = time.monotonic_ns()
+    got = []
+    for _ in range(20):   # python-can's path returns None at a datagram it cannot unpack
+        if (f := t.poll(now)) is not None:
+            got.append([f.arbitration_id, f.data.hex(), 0 < now - f.stamp_ns < 5_000_000_000])
+    out[name] = {"got": got, "dropped": dict(t.stats.rx_dropped), "errors": dict(t.stats.rx_errors)}
+print(json.dumps(out))
+for b in (fast, slow, raw):
+    b.shutdown() if b is raw else b.close()
+'''
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("unshare") is None or shutil.which("ip") is None,
+                    reason="needs root, unshare and ip for a private network namespace")
+def test_udp_multicast_fast_path_matches_python_can_in_a_private_namespace() -> None:
+    """The udp_multicast fast path (one non-blocking recvmsg per frame, python-can's own
+    unpack_message) delivers and drops what python-can's recv() path does, and counts a
+    datagram that is not python-can's format instead of failing."""
+    script = 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$@"'
+    res = subprocess.run(["unshare", "--net", "--", "sh", "-c", script, "netns", sys.executable,
+                          "-c", _UDP_SCRIPT], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout.splitlines()[-1])
+    assert out["fast_path"] is True and out["slow_path"] is False
+    fast = out["fast"]
+    # its own 0x102 is an echo; the other transport's 0x103 and the raw 0x101 are delivered
+    assert fast["got"] == [[0x101, "01" * 8, True], [0x103, "03" * 4, True]]
+    assert fast["dropped"] == {"extended": 1, "remote": 1, "error": 1, "echo": 1}
+    assert fast["errors"] == {"CanOperationError": 1}
+    slow = out["slow"]
+    assert slow["got"] == [[0x101, "01" * 8, True], [0x102, "02" * 8, True]]   # its 0x103: echo
+    assert slow["dropped"] == fast["dropped"] and slow["errors"] == fast["errors"]

@@ -72,8 +72,15 @@ def test_help_mentions_settings() -> None:
     out = subprocess.run(
         [str(script_path()), "--help"], capture_output=True, text=True, check=True
     ).stdout
-    for word in ("--setup", "HIL_CACHE", "HIL_UML_MEM", "HIL_UML_TIMEOUT", "--env"):
+    for word in ("--setup", "HIL_CACHE", "HIL_UML_MEM", "HIL_UML_TIMEOUT", "HIL_UML_SECCOMP", "--env"):
         assert word in out
+
+
+def test_a_bad_seccomp_setting_is_refused_before_anything_runs() -> None:
+    res = subprocess.run([str(script_path()), "true"], capture_output=True, text=True, timeout=60,
+                         env=dict(os.environ, HIL_UML_SECCOMP="maybe"), check=False)
+    assert res.returncode == 2
+    assert "HIL_UML_SECCOMP must be auto, on or off, not 'maybe'" in res.stderr
 
 
 @guest_only

@@ -117,9 +117,9 @@ def _stream(loop: StageResult, prefix: str) -> dict[str, Any]:
 
 
 def progress_line(s: dict[str, float], total_cycles: int, period_ns: int) -> str:
-    done_s = s["cycles"] * period_ns / 1e9
+    """Time is the soak's own (a cycle count would lag it by the slots that overruns skipped)."""
     all_s = total_cycles * period_ns / 1e9
-    return (f"soak {_hms(done_s)} / {_hms(all_s)}: cycles {int(s['cycles'])}, overruns "
+    return (f"soak {_hms(min(s['t_s'], all_s))} / {_hms(all_s)}: cycles {int(s['cycles'])}, overruns "
             f"{int(s['overruns'])}, SENSOR gaps {int(s['lost_sensor'])} (lost or not sent) late "
             f"{int(s['late_sensor'])}, worst lateness {s['worst_lateness_us']:.0f} us, RSS "
             f"{s['rss_controller_mb']:.0f} / {s['rss_plant_mb']:.0f} MB (controller / plant), "

@@ -161,9 +161,10 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
     run = AxisRun(transport.name)
     budget = 20_000_000
     now_ns = clock.now_ns
+    latest = [now_ns()]     # the loop's newest clock read: sends add no read of their own
 
     def send(can_id: int, data: bytes) -> object:
-        return transport.send(can_id, bytes(data), now_ns() + budget)
+        return transport.send(can_id, bytes(data), latest[0] + budget)
 
     import canopen
     net = canopen.Network(cast(Any, _SendsThrough(getattr(transport, "bus", None), send)))
@@ -185,7 +186,7 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
             if stop:
                 run.reason = f"stopped by {stop.reason}"
                 break
-            now = now_ns()
+            now = latest[0] = now_ns()
             if linger_until is not None and now >= linger_until:
                 run.reason = ("manager lost: heartbeat consumer timeout "
                               f"({(drive.consumer_time_ns() or 0) / 1e6:g} ms); drive "
@@ -219,7 +220,7 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
             if rx is None:
                 # the heartbeat consumer, once the socket is drained (heartbeats queued during
                 # a stall of this process count before it judges), on the monotonic clock
-                t = now_ns()
+                t = latest[0] = now_ns()
                 last_hb = drive.last_heartbeat_ns
                 if axis.poll(t):
                     run.last_heartbeat_ns = last_hb
@@ -232,6 +233,7 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
                     run.origin_ns = rx.rx_ns
                 if params.fault_at_sample is not None and axis.k + 1 == params.fault_at_sample:
                     drive.fault(P.ERR_OVERCURRENT, axis.plant_ns)
+            latest[0] = rx.rx_ns
             axis.feed(rx.arbitration_id, rx.data, rx.rx_ns)
     finally:
         axis.stop()

@@ -209,7 +209,7 @@ def run_servo(transport: FrameTransport, emulation: Emulation, x0: tuple[float, 
             if out.reply is not None or out.command:
                 last_rx_ns = rx.rx_ns
             if out.reply is not None:
-                transport.send(*out.reply, now_ns() + budget)
+                transport.send(*out.reply, rx.rx_ns + budget)   # no clock read of its own
             if not out.command:
                 started = started or servo.replies > 0
                 continue
@@ -222,7 +222,7 @@ def run_servo(transport: FrameTransport, emulation: Emulation, x0: tuple[float, 
                     run.reason, run.exit_code = "plant state not finite", 1
                     break
                 if out.pending is not None:    # a command's query: the state after the advance
-                    transport.send(*servo.answer(out.pending, k * period), now_ns() + budget)
+                    transport.send(*servo.answer(out.pending, k * period), rx.rx_ns + budget)
             elif next_tick is None and servo.mode is Mode.POSITION:
                 next_tick = now_ns() + period
                 run.origin_ns = rx.rx_ns
