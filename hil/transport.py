@@ -192,7 +192,7 @@ class FrameTransport(Protocol):
 
     def send(self, arbitration_id: int, data: bytes, deadline_ns: int | None = None) -> bool: ...
 
-    def recv(self, timeout_s: float | None) -> RxFrame | None: ...
+    def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None: ...
 
     def poll(self, rx_ns: int) -> RxFrame | None: ...
 
@@ -262,6 +262,7 @@ class CanTransport:
         # python-can's own pack_message / unpack_message for its wire format.
         self._sock: socket.socket | None = None
         self._udp: tuple[socket.socket, Any, int] | None = None
+        self._drained = False   # the last non-blocking read found the socket empty
         name = type(bus).__name__
         if fast and sock is not None and name == "SocketcanBus":
             self._sock = sock
@@ -397,6 +398,7 @@ class CanTransport:
                 cf, anc, _flags, _addr = sock.recvmsg(CANFD_MTU, ANCILLARY_SIZE,
                                                       socket.MSG_DONTWAIT)
             except BlockingIOError:
+                self._drained = True
                 return None
             except OSError as exc:
                 stats.rx_errors[_error_kind(exc)] += 1
@@ -421,6 +423,7 @@ class CanTransport:
                 stats.rx_dropped["echo"] += 1
                 continue
             stats.rx_frames += 1
+            self._drained = False
             return RxFrame(can_id, data, now, self._stamp(anc, now), is_fd)
 
     def _stamp(self, anc: list[tuple[int, int, bytes]], now: int) -> int:
@@ -443,6 +446,7 @@ class CanTransport:
             try:
                 blob, anc, _flags, _addr = sock.recvmsg(size, ANCILLARY_SIZE, socket.MSG_DONTWAIT)
             except BlockingIOError:
+                self._drained = True
                 return None
             except OSError as exc:
                 stats.rx_errors[_error_kind(exc)] += 1
@@ -454,6 +458,7 @@ class CanTransport:
                 continue
             frame = self._accept(msg, now, self._stamp(anc, now))
             if frame is not None:
+                self._drained = False
                 return frame
 
     def _accept(self, msg: can.Message, now: int, stamp: int | None = None) -> RxFrame | None:
@@ -485,28 +490,37 @@ class CanTransport:
             return RxFrame(can_id, data, now, stamp, bool(msg.is_fd))
         return None
 
-    def recv(self, timeout_s: float | None) -> RxFrame | None:
-        """The next data frame within timeout_s (None: wait forever, 0: poll)."""
+    def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None:
+        """The next data frame within timeout_s (None: wait forever, 0: poll). ``now_ns``: the
+        caller's fresh clock read, saved here (in the User-Mode-Linux guest every clock read and
+        every socket call is a system call of 20-40 us)."""
         clock = self.clock
         stats = self.stats
+        now = clock.now_ns() if now_ns is None else now_ns
         sock = self._sock or (self._udp[0] if self._udp is not None else None)
-        if sock is not None:   # one clock read per wake (a system call in the UML guest)
+        if sock is not None:   # one clock read per wake
             fast_poll = self._poll_socket if self._sock is not None else self._poll_udp
-            now = clock.now_ns()
             end = None if timeout_s is None else now + int(max(timeout_s, 0.0) * 1e9)
+            # the last read found the socket empty: wait first (no read that would fail)
+            read = not self._drained or (end is not None and end <= now)
             while True:
-                frame = fast_poll(now)
-                if frame is not None:
-                    return frame
-                if end is not None and end <= now:
-                    return None
+                if read:
+                    frame = fast_poll(now)
+                    if frame is not None:
+                        return frame
+                    if end is not None and end <= now:
+                        return None
                 try:
-                    select.select([sock], [], [], None if end is None else (end - now) * 1e-9)
+                    ready, _, _ = select.select([sock], [], [], None if end is None
+                                                else (end - now) * 1e-9)
                 except (OSError, ValueError) as exc:
                     stats.rx_errors[_error_kind(exc)] += 1
                     return None
                 now = clock.now_ns()
-        deadline = None if timeout_s is None else clock.now_ns() + int(max(timeout_s, 0.0) * 1e9)
+                read = bool(ready)
+                if not ready and end is not None and end <= now:
+                    return None
+        deadline = None if timeout_s is None else now + int(max(timeout_s, 0.0) * 1e9)
         wait = timeout_s
         while True:
             try:

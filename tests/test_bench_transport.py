@@ -289,6 +289,34 @@ for name, t in (("fast", fast), ("slow", slow)):
         if (f := t.poll(now)) is not None:
             got.append([f.arbitration_id, f.data.hex(), 0 < now - f.stamp_ns < 5_000_000_000])
     out[name] = {"got": got, "dropped": dict(t.stats.rx_dropped), "errors": dict(t.stats.rx_errors)}
+# recv after a drain: it waits first (no read that would fail), a poll still reads
+class Counting:
+    def __init__(self, sock):
+        self.sock, self.reads = sock, 0
+    def fileno(self):
+        return self.sock.fileno()
+    def recvmsg(self, *a):
+        self.reads += 1
+        return self.sock.recvmsg(*a)
+sock, dest, size = fast._udp
+fast._udp = (Counting(sock), dest, size)
+while fast.poll(time.monotonic_ns()) is not None:
+    pass
+raw.send(can.Message(arbitration_id=0x104, data=b"\x04", is_extended_id=False))
+time.sleep(0.1)
+polled = fast.recv(0)
+assert fast.poll(time.monotonic_ns()) is None   # drained again
+import threading
+later = threading.Timer(0.1, lambda: raw.send(can.Message(arbitration_id=0x105, data=b"\x05",
+                                                          is_extended_id=False)))
+later.start()
+reads0 = fast._udp[0].reads
+waited = fast.recv(5.0, time.monotonic_ns())
+out["after_drain"] = {"polled": polled is not None and polled.arbitration_id,
+                      "waited": waited is not None and waited.arbitration_id,
+                      "reads_for_wait": fast._udp[0].reads - reads0,
+                      "timed_out": fast.recv(0.05) is None}
+later.join()
 print(json.dumps(out))
 for b in (fast, slow, raw):
     b.shutdown() if b is raw else b.close()
@@ -300,7 +328,8 @@ for b in (fast, slow, raw):
 def test_udp_multicast_fast_path_matches_python_can_in_a_private_namespace() -> None:
     """The udp_multicast fast path (one non-blocking recvmsg per frame, python-can's own
     unpack_message) delivers and drops what python-can's recv() path does, and counts a
-    datagram that is not python-can's format instead of failing."""
+    datagram that is not python-can's format instead of failing; on a drained socket recv()
+    waits before it reads (no read that would fail), and recv(0) still reads."""
     script = 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$@"'
     res = subprocess.run(["unshare", "--net", "--", "sh", "-c", script, "netns", sys.executable,
                           "-c", _UDP_SCRIPT], capture_output=True, text=True, timeout=120)
@@ -315,3 +344,6 @@ def test_udp_multicast_fast_path_matches_python_can_in_a_private_namespace() -> 
     slow = out["slow"]
     assert slow["got"] == [[0x101, "01" * 8, True], [0x102, "02" * 8, True]]   # its 0x103: echo
     assert slow["dropped"] == fast["dropped"] and slow["errors"] == fast["errors"]
+    # recv on a drained socket selects first: one read for the frame it waited for
+    assert out["after_drain"] == {"polled": 0x104, "waited": 0x105, "reads_for_wait": 1,
+                                  "timed_out": True}

@@ -75,8 +75,8 @@ class Bus:
             return RxFrame(fid, data, rx_ns, t)
         return None
 
-    def recv(self, timeout_s: float | None) -> RxFrame | None:
-        now = self.clock.now_ns()
+    def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None:
+        now = self.clock.now_ns() if now_ns is None else now_ns
         if self.pending:
             t = self.pending[0][0]
             if timeout_s is None or t <= now + timeout_s * 1e9:

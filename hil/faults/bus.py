@@ -284,9 +284,9 @@ class FaultyTransport:
                 return None
             self._ingest(rx, rx_ns)
 
-    def recv(self, timeout_s: float | None) -> RxFrame | None:
+    def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None:
         clock = self.clock
-        now = clock.now_ns()
+        now = clock.now_ns() if now_ns is None else now_ns
         deadline = None if timeout_s is None else now + int(max(timeout_s, 0.0) * 1e9)
         while True:
             self._flush_tx(now)
@@ -298,7 +298,7 @@ class FaultyTransport:
                 if due is not None and (wake is None or due < wake):
                     wake = due
             wait = None if wake is None else max(wake - now, 0) * 1e-9
-            rx = self.inner.recv(wait)
+            rx = self.inner.recv(wait, now)
             now = clock.now_ns()
             if rx is not None:
                 self._ingest(rx, now)

@@ -708,6 +708,18 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
             SkipLimit(params.skip_limit, max(1, round(SKIP_WINDOW_S * 1e9 / period_ns)))
         hold: _Hold | None = None
         last_used = -1                  # bus stamp of the measurement the last step used
+
+        def wait_fresh(until: int) -> None:
+            """Frames until this slot's measurement is in, or until ``until``: one clock read,
+            then each frame's own receive time (a clock read is a system call in the guest)."""
+            now = now_ns()
+            while not node.fresh and now < until:
+                rx = recv((until - now) * 1e-9, now)
+                if rx is None:       # the deadline passed (or the socket failed: counted)
+                    return
+                now = rx.rx_ns
+                node.on_frame(rx)
+
         while True:
             slot, due, woke = sched.wait(clock)
             node.cycle = slot
@@ -729,14 +741,7 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
                     break
                 node.on_frame(rx)
             if sync_paced:   # the TPDOs answer this slot's SYNC: wait for them, at most 0.6 period
-                until = due + period_ns * 6 // 10
-                while not node.fresh:
-                    left = until - now_ns()
-                    if left <= 0:
-                        break
-                    rx = recv(left * 1e-9)
-                    if rx is not None:
-                        node.on_frame(rx)
+                wait_fresh(due + period_ns * 6 // 10)
                 if node.sensor is None:      # nothing yet: the first slots of the run
                     if beat.due(now_ns(), node.changed):
                         send_all(send, node.status_frames(), due + period_ns * 3 // 4)
@@ -745,14 +750,7 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
                     continue
             # woken before this period's SENSOR: take it the moment it arrives (bounded wait)
             elif params.sensor_wait_ns and not node.fresh:
-                until = due + params.sensor_wait_ns
-                while not node.fresh:
-                    left = until - now_ns()
-                    if left <= 0:
-                        break
-                    rx = recv(left * 1e-9)
-                    if rx is not None:
-                        node.on_frame(rx)
+                wait_fresh(due + params.sensor_wait_ns)
             node.supervise(woke)
             if hold is None and node.reason is not None:
                 hold = _stop_or_hold(run, node, params, rearm)

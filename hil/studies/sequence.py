@@ -242,8 +242,8 @@ class Tap:
         self.poll_ns += self.now_ns() - t0
         return self._seen(rx)
 
-    def recv(self, timeout_s: float | None) -> RxFrame | None:
-        return self._seen(self.inner.recv(timeout_s))
+    def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None:
+        return self._seen(self.inner.recv(timeout_s, now_ns))
 
     def send(self, arbitration_id: int, data: bytes, deadline_ns: int | None = None) -> bool:
         t = self.now_ns()

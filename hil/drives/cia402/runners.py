@@ -181,12 +181,13 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
     last_sync_ns: int | None = None
     linger_until: int | None = None
     steps_done: int | None = None
+    now = now_ns()
     try:
         while True:
             if stop:
                 run.reason = f"stopped by {stop.reason}"
                 break
-            now = latest[0] = now_ns()
+            latest[0] = now    # the last frame's receive time, else a fresh read
             if linger_until is not None and now >= linger_until:
                 run.reason = ("manager lost: heartbeat consumer timeout "
                               f"({(drive.consumer_time_ns() or 0) / 1e6:g} ms); drive "
@@ -216,17 +217,18 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
                     run.reason = f"completed {params.steps} samples"
                     break
             wait = 0.01 if last_sync_ns is None else period * 2e-9
-            rx = transport.recv(wait)
+            rx = transport.recv(wait, now)
             if rx is None:
                 # the heartbeat consumer, once the socket is drained (heartbeats queued during
                 # a stall of this process count before it judges), on the monotonic clock
-                t = latest[0] = now_ns()
+                t = now = latest[0] = now_ns()
                 last_hb = drive.last_heartbeat_ns
                 if axis.poll(t):
                     run.last_heartbeat_ns = last_hb
                     run.quick_stop_ns = t
                     linger_until = t + 2 * (drive.consumer_time_ns() or 0)
                 continue
+            now = rx.rx_ns
             if rx.arbitration_id == P.SYNC_ID:
                 last_sync_ns = rx.rx_ns
                 if run.origin_ns is None:

@@ -166,12 +166,13 @@ def run_servo(transport: FrameTransport, emulation: Emulation, x0: tuple[float, 
 
     if ready is not None:
         ready()
+    now = now_ns()
     try:
         while True:
             if stop:
                 run.reason = f"stopped by {stop.reason}"
                 break
-            now = now_ns()
+            # now: the last frame's receive time, else a fresh read (a system call in the guest)
             if not started and params.start_timeout_ns is not None and \
                     now - start >= params.start_timeout_ns:
                 run.reason, run.exit_code = "no command within the start timeout", 1
@@ -200,10 +201,12 @@ def run_servo(transport: FrameTransport, emulation: Emulation, x0: tuple[float, 
             due = servo.watchdog_deadline_ns()
             if due is not None:
                 wait = min(wait, max(due - now, 0) * 1e-9)
-            rx = transport.recv(wait)
+            rx = transport.recv(wait, now)
             if rx is None:
-                servo.check_watchdog(now_ns(), k * period)
+                now = now_ns()
+                servo.check_watchdog(now, k * period)
                 continue
+            now = rx.rx_ns
             out = servo.handle(rx.arbitration_id, rx.data, rx.rx_ns, k * period,
                                defer=params.lockstep)
             if out.reply is not None or out.command:
