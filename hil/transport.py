@@ -394,15 +394,10 @@ class CanTransport:
         assert sock is not None
         stats = self.stats
         while True:
-            try:
-                cf, anc, _flags, _addr = sock.recvmsg(CANFD_MTU, ANCILLARY_SIZE,
-                                                      socket.MSG_DONTWAIT)
-            except BlockingIOError:
-                self._drained = True
+            got = self._read(sock, CANFD_MTU)
+            if got is None:
                 return None
-            except OSError as exc:
-                stats.rx_errors[_error_kind(exc)] += 1
-                return None
+            cf, anc = got
             size = len(cf)
             is_fd = size == CANFD_MTU
             if size != CAN_FRAME.size and not (is_fd and self.fd):
@@ -426,6 +421,19 @@ class CanTransport:
             self._drained = False
             return RxFrame(can_id, data, now, self._stamp(anc, now), is_fd)
 
+    def _read(self, sock: socket.socket, size: int) -> tuple[bytes, list[tuple[int, int, bytes]]] | None:
+        """One non-blocking recvmsg -> (data, ancillary data); None when the socket is empty
+        (drained) or failed (counted)."""
+        try:
+            data, anc, _flags, _addr = sock.recvmsg(size, ANCILLARY_SIZE, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            self._drained = True
+            return None
+        except OSError as exc:
+            self.stats.rx_errors[_error_kind(exc)] += 1
+            return None
+        return data, anc
+
     def _stamp(self, anc: list[tuple[int, int, bytes]], now: int) -> int:
         """The SO_TIMESTAMPNS stamp of a recvmsg() on the monotonic clock (now when it has none
         or it is not plausible)."""
@@ -443,14 +451,10 @@ class CanTransport:
         sock, _dest, size = self._udp
         stats = self.stats
         while True:
-            try:
-                blob, anc, _flags, _addr = sock.recvmsg(size, ANCILLARY_SIZE, socket.MSG_DONTWAIT)
-            except BlockingIOError:
-                self._drained = True
+            got = self._read(sock, size)
+            if got is None:
                 return None
-            except OSError as exc:
-                stats.rx_errors[_error_kind(exc)] += 1
-                return None
+            blob, anc = got
             try:
                 msg = unpack_message(blob, check=True)
             except Exception:  # noqa: BLE001 - not python-can's format: counted as python-can would
