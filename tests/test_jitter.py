@@ -104,20 +104,22 @@ def test_breakdown_parts_add_up_to_the_latency_and_overruns_get_a_cause() -> Non
     rows = [(1000, 1010, 500, 5, 1030, 1080, 1090, 1100, False),
             (2000, 2012, 2020, 3, 2040, 2090, 2095, 2099, False),   # SENSOR came in the drain
             (3000, 3900, None, 0, 3950, 3990, 3995, 4100, True),    # late wake, no new SENSOR
-            (4000, 4001, 3000, 1, 4002, 5500, 5501, 5510, True)]    # a long step
+            (4000, 4001, 3000, 1, 4002, 5500, 5501, 5510, True),    # a long step
+            (6000, 6005, 6900, 2, 6910, 6950, 6955, 7010, True)]    # the reply came late
     tap = FakeTap([(r[3], r[2], 7 if r[2] else None, r[6]) for r in rows])
     ctl = TimedController(SimpleNamespace(), lambda: 0)
     probe = CycleProbe(tap, ctl, keep_samples=True)
     for due, woke, stamp, _, t_in, t_out, _, t2, over in rows:
         ctl.t_enter, ctl.t_exit = t_in, t_out
         probe(SimpleNamespace(timing=CycleTiming(due, woke, stamp or 0, t2, t_out - t_in, over)))
-    assert probe.cycles == 4 and probe.stale == 1 and probe.s2c.n == 3
-    assert all(h.n == 3 for h in probe.parts.values())
+    assert probe.cycles == 5 and probe.stale == 1 and probe.s2c.n == 4
+    assert all(h.n == 4 for h in probe.parts.values())
     parts_sum = sum(h.sum_ns for h in probe.parts.values())
-    assert parts_sum == probe.s2c.sum_ns == (1100 - 500) + (2099 - 2020) + (5510 - 3000)
-    assert probe.parts["receive_wait"].sum_ns == 510 + 0 + 1001
-    assert dict(probe.causes) == {"wake": 1, "step": 1}
-    assert probe.samples == [(7, 500), (7, 2020), (7, 3000)]
+    assert parts_sum == probe.s2c.sum_ns == (1100 - 500) + (2099 - 2020) + (5510 - 3000) \
+        + (7010 - 6900)
+    assert probe.parts["receive_wait"].sum_ns == 510 + 0 + 1001 + 0
+    assert dict(probe.causes) == {"wake": 1, "step": 1, "reply": 1}
+    assert probe.samples == [(7, 500), (7, 2020), (7, 3000), (7, 6900)]
 
 
 def test_transit_matches_each_stamp_to_the_latest_send_of_its_sample() -> None:
@@ -270,6 +272,25 @@ def test_echo_and_closed_loops_run_with_their_breakdown(tmp_path: Path) -> None:
         assert sum(s["overrun_causes"].values()) == s["overruns"]
     from logs.reader import read_cycles
     assert len(read_cycles(tmp_path / "jitter.mcap")["cycle"]) > 0    # hil review reads it
+
+
+@pytest.mark.slow
+@netns
+@pytest.mark.parametrize("actuator", ["cia402", "odrive", "moteus"])
+def test_the_closed_loop_runs_on_every_actuator_with_its_own_frames(tmp_path: Path,
+                                                                    actuator: str) -> None:
+    """The closed stage runs the actuator's own emulator (the CiA 402 drive + encoder, the
+    ODrive, the moteus servo on CAN FD), and the breakdown follows that protocol's measurement
+    and set-point frames: every cycle that stepped on a new measurement is in it."""
+    assert main(["jitter", "--actuator", actuator, "--stages", "closed", "--seconds", "1",
+                 "--rt-priority", "off", "--fallback", "netns", "--quiet",
+                 "--out", str(tmp_path)]) == 0
+    s = read(tmp_path)["stages"]["closed"]
+    n = s["sensor_to_command_us"]["n"]
+    assert n > s["cycles"] // 2 and ordered(s["sensor_to_command_us"])
+    assert n + s["stale_sensor_cycles"] == s["cycles"]
+    assert all(p["n"] == n for p in s["breakdown_us"].values())
+    assert sum(s["overrun_causes"].values()) == s["overruns"]
 
 
 @pytest.mark.slow

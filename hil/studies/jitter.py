@@ -63,9 +63,12 @@ class Stage(Enum):
 ALL_STAGES = tuple(Stage)
 LOOP_STAGES = (Stage.ECHO, Stage.CLOSED)
 PARTS = ("receive_wait", "receive", "decode", "step", "encode", "send")
-CAUSES = {"wake": "late wake-up (OS)", "receive": "receive syscalls (kernel)",
+CAUSES = {"wake": "late wake-up (OS)",
+          "reply": "waiting for the measurement (the actuator's answer, or a late SENSOR)",
+          "receive": "receive syscalls (kernel)",
           "decode": "decode and node (bench)", "step": "controller step (bench)",
-          "encode": "encode (bench)", "send": "send syscall (kernel)"}
+          "encode": "encode (bench)", "send": "send syscall (kernel)",
+          "unrecorded": "a slot with no cycle record (no measurement yet, or holding)"}
 BENCH_CAUSES = ("decode", "step", "encode")
 PEER_READY_S = 60.0
 
@@ -381,10 +384,13 @@ class CycleProbe:
                 self.samples.append((seq, stamp))
         if t.overrun:
             self.overruns += 1
-            drain = ctl.t_enter - woke
+            # a measurement that came in after the wake-up: the wait for it is its own part
+            # (a SYNC-paced drive's reply, a SENSOR after --sensor-wait's early wake-up)
+            got = woke if stamp is None or stamp < woke else stamp
+            drain = ctl.t_enter - got
             receive = min(poll_ns, drain)
-            seg = {"wake": late, "receive": receive, "decode": drain - receive, "step": step,
-                   "encode": encode, "send": send}
+            seg = {"wake": late, "reply": got - woke, "receive": receive,
+                   "decode": drain - receive, "step": step, "encode": encode, "send": send}
             self.causes[max(seg, key=seg.__getitem__)] += 1
         if self.then is not None:
             self.then(rec)
@@ -510,7 +516,7 @@ def run_loop(stage: Stage, p: JitterParams, setup: LoopSetup, workdir: Path, *,
     called once the loop is about to start (the soak's progress reporter hooks in there)."""
     from controller.model_file import load_model
     from hil.config import load_scenario, make_controller
-    from hil.drives import controller_drive
+    from hil.drives import controller_drive, wire_frames
     from hil.nodes import controller as cn
     from hil.nodes.common import RunMode
     from hil.signals import StopFlag, stop_on_signals
@@ -535,9 +541,11 @@ def run_loop(stage: Stage, p: JitterParams, setup: LoopSetup, workdir: Path, *,
     peer = Peer(kind, setup, p.period_ns, p.priority, p.cpu, workdir)
     rec = None
     try:
-        transport = open_bus(parse_bus(setup.bus))
+        fd = scenario.actuator.kind.value == "moteus"   # CAN FD, extended ids
+        transport = open_bus(parse_bus(setup.bus), fd=fd, extended=fd)
+        names = wire_frames(scenario.actuator, False).names
         tap = Tap(transport, MONOTONIC.now_ns, period_ns=p.period_ns, rx_ids=(SENSOR_ID,),
-                  drop=drop)
+                  drop=drop, measurement_id=names["measurement"], setpoint_id=names["setpoint"])
         ctl = TimedController(inner, MONOTONIC.now_ns)
         then = None
         if setup.log_path is not None:
@@ -560,6 +568,9 @@ def run_loop(stage: Stage, p: JitterParams, setup: LoopSetup, workdir: Path, *,
     finally:
         peer_doc = peer.stop()
     sent = peer.sent()
+    unrecorded = run.overruns - sum(probe.causes.values())   # e.g. before the first TPDOs
+    if unrecorded > 0:
+        probe.causes["unrecorded"] += unrecorded
     r = StageResult(stage, probe.lateness, cycles=probe.cycles, overruns=run.overruns,
                     skipped=run.skipped, parts=probe.parts, sensor_to_command=probe.s2c,
                     causes=probe.causes, stale=probe.stale, peer=peer_doc)

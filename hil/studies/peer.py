@@ -2,8 +2,9 @@
 
 ``echo``: a loop-back node with no plant: every period (absolute deadlines) it sends SENSOR
 with a constant angle and the slot as sample, and counts the COMMANDs that come back.
-``plant``: the plant emulator's real-time runner (hil.nodes.plant.run_realtime, with the
-scenario's actuator), as ``hil emulate`` runs it. Both count COMMANDs by their cycle numbers (lost, duplicated, out of
+``plant``: the emulator of the scenario's actuator in real time, as ``hil emulate`` runs it
+(hil.nodes.plant.run_realtime for bench and ODrive, the CiA 402 drive + encoder, the moteus
+servo). Both count COMMANDs by their cycle numbers (lost, duplicated, out of
 order, late) through a ``Tap``, can drop one SENSOR on purpose (--drop-sensor N: N samples after the
 first COMMAND), and write a
 JSON report (and, with --sent, each SENSOR's send time) when SIGTERM/SIGINT stops them.
@@ -68,20 +69,48 @@ def run_echo(tap: Tap, period_ns: int, stop: StopFlag) -> dict[str, Any]:
             "rejected": dict(rx.rejects), "transport": tap.stats.as_dict()}
 
 
-def run_plant(tap: Tap, args: argparse.Namespace, period_ns: int, stop: StopFlag) -> dict[str, Any]:
-    from hil.config import load_scenario
-    from hil.drives import SafetyParams
-    from hil.nodes import plant as pn
+def run_plant(tap: Tap, scenario: Any, args: argparse.Namespace, period_ns: int,
+              stop: StopFlag) -> dict[str, Any]:
+    """The emulator of the scenario's actuator in real time, as ``hil emulate`` runs it: the
+    plant-paced runner (bench, ODrive), the SYNC-paced CiA 402 drive + encoder, or the moteus
+    servo that answers the controller's queries."""
+    from hil.drives import ActuatorKind, SafetyParams
     from plant_emulator.emulation import Emulation
 
-    scenario = load_scenario(args.scenario, list(args.overrides))
     case = scenario.cases[args.case]
-    params = pn.EmulatorParams(RunMode.REALTIME, period_ns, None,
-                               SafetyParams(round(args.watchdog_ms * 1e6)),
-                               actuator=scenario.actuator)
-    run = pn.run_realtime(tap, Emulation(scenario.plant, scenario.sensor, scenario.period_s),
-                          (case.x0[0], case.x0[1]), params, stop=stop)
-    return run.summary()
+    emulation = Emulation(scenario.plant, scenario.sensor, scenario.period_s)
+    x0 = (case.x0[0], case.x0[1])
+    safety = SafetyParams(round(args.watchdog_ms * 1e6))
+    kind = scenario.actuator.kind
+    if kind is ActuatorKind.CIA402:      # its heartbeat consumer is set by the manager (0x1016)
+        from hil.drives import cia402_params
+        from hil.drives.cia402.runners import AxisParams, run_axis
+        return run_axis(tap, emulation, x0, cia402_params(scenario.actuator),
+                        AxisParams(period_ns), stop=stop).summary()
+    if kind is ActuatorKind.MOTEUS:
+        from hil.drives.moteus.runners import ServoRunParams, run_servo
+        from hil.drives.moteus.servo import ServoParams
+        return run_servo(tap, emulation, x0, scenario.actuator,
+                         ServoParams.of(scenario.actuator, safety.watchdog_ns, safety.ramp_ns),
+                         ServoRunParams(period_ns, False), stop=stop).summary()
+    from hil.nodes import plant as pn
+    params = pn.EmulatorParams(RunMode.REALTIME, period_ns, None, safety, actuator=scenario.actuator)
+    return pn.run_realtime(tap, emulation, x0, params, stop=stop).summary()
+
+
+def _load_plant(args: argparse.Namespace) -> tuple[Any, bool]:
+    """The scenario, its emulator's modules imported (before the real-time priority), and
+    whether its actuator speaks CAN FD (moteus, extended ids)."""
+    import importlib
+
+    from hil.config import load_scenario
+    from hil.drives import ActuatorKind
+    scenario = load_scenario(args.scenario, list(args.overrides))
+    kind = scenario.actuator.kind
+    importlib.import_module({ActuatorKind.CIA402: "hil.drives.cia402.runners",
+                             ActuatorKind.MOTEUS: "hil.drives.moteus.runners"}
+                            .get(kind, "hil.nodes.plant"))
+    return scenario, kind is ActuatorKind.MOTEUS
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -102,11 +131,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sent", metavar="FILE.npy", help="write (sample, send time ns) of each SENSOR")
     ap.add_argument("--ready", metavar="FILE", help="touch FILE once the bus is open")
     args = ap.parse_args(argv)
-    if args.kind == "plant":
-        import hil.nodes.plant  # noqa: F401  (imports before the real-time priority)
+    scenario, fd = _load_plant(args) if args.kind == "plant" else (None, False)
     stop = StopFlag()
     with stop_on_signals(stop):
-        transport = open_bus(parse_bus(args.bus))
+        transport = open_bus(parse_bus(args.bus), fd=fd, extended=fd)
         apply_rt(RtOptions(args.rt_priority, args.cpu, False))
         drop = None if args.drop_sensor is None else DropRule(SENSOR_ID, args.drop_sensor)
         tap = Tap(transport, MONOTONIC.now_ns, period_ns=args.period_ns, rx_ids=(COMMAND_ID,),
@@ -118,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.kind == "echo":
                 doc = run_echo(tap, args.period_ns, stop)
             else:
-                doc = run_plant(tap, args, args.period_ns, stop)
+                doc = run_plant(tap, scenario, args, args.period_ns, stop)
         finally:
             transport.close()
     doc.update(tap.report())

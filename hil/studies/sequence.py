@@ -178,15 +178,20 @@ def _seq_of(arbitration_id: int, data: bytes) -> int | None:
 class Tap:
     """A FrameTransport around another one; see the module docstring.
 
-    Per cycle (``take_cycle()`` resets): time spent inside poll() calls, the kernel stamp of
-    the newest SENSOR polled, and when the first COMMAND send started. ``sent_sensor_ns``
+    Per cycle (``take_cycle()`` resets): time spent inside poll() calls (and in recv() calls
+    after the frame they waited for had arrived), the kernel stamp of
+    the newest SENSOR polled, and when the first COMMAND send started (another actuator's
+    protocol: its measurement and set-point frames, ``hil.drives.wire_frames``). ``sent_sensor_ns``
     (when ``keep_sent``) maps each SENSOR sample sent to the clock just before its send.
     """
 
     def __init__(self, inner: FrameTransport, now_ns: Callable[[], int], *, period_ns: int,
                  rx_ids: tuple[int, ...] = (), drop: DropRule | None = None,
-                 keep_sent: bool = False) -> None:
+                 keep_sent: bool = False, measurement_id: int = SENSOR_ID,
+                 setpoint_id: int = COMMAND_ID) -> None:
         self.inner = inner
+        # the frames the per-cycle figures follow (another actuator's protocol: its own)
+        self.measurement_id, self.setpoint_id = measurement_id, setpoint_id
         self.name = inner.name
         self.now_ns = now_ns
         self.trackers = {i: SequenceTracker(period_ns) for i in rx_ids}
@@ -206,6 +211,11 @@ class Tap:
     @property
     def stats(self) -> TransportStats:
         return self.inner.stats
+
+    @property
+    def bus(self) -> object:
+        """The python-can bus below (the canopen library's periodic heartbeat runs on it)."""
+        return getattr(self.inner, "bus", None)
 
     def take_cycle(self) -> tuple[int, int | None, int | None, int | None]:
         """(ns inside poll(), stamp and sample of the newest SENSOR polled, start of the first
@@ -231,7 +241,7 @@ class Tap:
                 seq = _seq_of(rx.arbitration_id, rx.data)
                 if seq is not None:
                     tr.feed(seq, stamp)
-            if rx.arbitration_id == SENSOR_ID:
+            if rx.arbitration_id == self.measurement_id:
                 self.sensor_stamp_ns, self.sensor_rx_ns = stamp, rx.rx_ns
                 self.sensor_seq = seq
         return rx
@@ -243,11 +253,18 @@ class Tap:
         return self._seen(rx)
 
     def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None:
-        return self._seen(self.inner.recv(timeout_s, now_ns))
+        rx = self._seen(self.inner.recv(timeout_s, now_ns))
+        if rx is not None and rx.stamp_ns < rx.rx_ns:
+            # the receive part of a frame waited for: from its arrival (or the call, when it
+            # was already there) to the wake-up that read it (no clock read of its own)
+            start = rx.stamp_ns if now_ns is None or now_ns < rx.stamp_ns else now_ns
+            if rx.rx_ns > start:
+                self.poll_ns += rx.rx_ns - start
+        return rx
 
     def send(self, arbitration_id: int, data: bytes, deadline_ns: int | None = None) -> bool:
         t = self.now_ns()
-        if arbitration_id == COMMAND_ID and self.command_send_ns is None:
+        if arbitration_id == self.setpoint_id and self.command_send_ns is None:
             self.command_send_ns = t
         tr = self.sent.get(arbitration_id)
         seq = None
