@@ -709,10 +709,10 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
         hold: _Hold | None = None
         last_used = -1                  # bus stamp of the measurement the last step used
 
-        def wait_fresh(until: int) -> None:
-            """Frames until this slot's measurement is in, or until ``until``: one clock read,
-            then each frame's own receive time (a clock read is a system call in the guest)."""
-            now = now_ns()
+        def wait_fresh(until: int, now: int) -> None:
+            """Frames until this slot's measurement is in, or until ``until``; ``now``: the
+            wake-up, then each frame's own receive time (no clock read of its own: one is a
+            system call in the guest; an early ``now`` only lengthens a wait that times out)."""
             while not node.fresh and now < until:
                 rx = recv((until - now) * 1e-9, now)
                 if rx is None:       # the deadline passed (or the socket failed: counted)
@@ -741,7 +741,7 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
                     break
                 node.on_frame(rx)
             if sync_paced:   # the TPDOs answer this slot's SYNC: wait for them, at most 0.6 period
-                wait_fresh(due + period_ns * 6 // 10)
+                wait_fresh(due + period_ns * 6 // 10, woke)
                 if node.sensor is None:      # nothing yet: the first slots of the run
                     if beat.due(now_ns(), node.changed):
                         send_all(send, node.status_frames(), due + period_ns * 3 // 4)
@@ -750,7 +750,7 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
                     continue
             # woken before this period's SENSOR: take it the moment it arrives (bounded wait)
             elif params.sensor_wait_ns and not node.fresh:
-                wait_fresh(due + params.sensor_wait_ns)
+                wait_fresh(due + params.sensor_wait_ns, woke)
             node.supervise(woke)
             if hold is None and node.reason is not None:
                 hold = _stop_or_hold(run, node, params, rearm)
