@@ -3,6 +3,7 @@ process), and the real-time loops on a simulated clock (bit-identical to the sim
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections import deque
 from typing import Any
@@ -221,6 +222,24 @@ def test_realtime_controller_on_a_simulated_clock_equals_lockstep() -> None:
     assert modes[-1] is Mode.SAFE_STOP and modes.count(Mode.RUN) == n
 
 
+def test_a_run_without_its_trace_sends_the_same_commands_and_counts_its_cycles() -> None:
+    """keep_trace=False (a soak: memory stays flat): the same commands bit for bit, the cycles
+    counted, nothing kept per cycle."""
+    n = 300
+    runs = []
+    for keep in (True, False):
+        clock = SimulatedClock(0)
+        fake, applied = answering_plant(clock)
+        c = cn.run_realtime(fake, make_controller(SC),
+                            cn.ControllerParams(RunMode.REALTIME, SC.period_s, n, 5 * MS,
+                                                keep_trace=keep), clock=clock)
+        runs.append((c, bits(applied)))
+    (kept, u_kept), (bare, u_bare) = runs
+    assert np.array_equal(u_kept, u_bare)
+    assert kept.cycles == bare.cycles == len(kept.cycle) == n and len(bare.cycle) == 0
+    assert bare.summary()["cycles"] == n
+
+
 def test_realtime_controller_stops_with_overrun_when_it_cannot_hold_its_period() -> None:
     """From cycle 200 on every cycle takes 1.2 periods: each skips the next slot (half the
     slots skipped). With --skip-limit 0.2 the loop stops with OVERRUN at the first full
@@ -339,6 +358,18 @@ def test_realtime_emulator_watchdog_trips_at_its_deadline() -> None:
     assert np.allclose(np.diff(e.t_s), 1e-3) and e.t_s[0] == pytest.approx(0.7e-3)
     assert e.u[0] == 1.0 and e.u[-1] == 0.0            # ramped to zero after the trip
     assert len(e.latency_ns) == 30
+    # without its trace (a soak): the same frames on the bus, the samples counted, none kept
+    clock = SimulatedClock(0)
+    bare = FakeTransport(clock)
+    seq = TxSeq()
+    for t in times:
+        bare.deliver(t, *encode_command(Command(1.0, Mode.RUN, 0, seq.take(COMMAND_ID)))[:2])
+    params = dataclasses.replace(emulator_params(RunMode.REALTIME, 100, watchdog_ms=5),
+                                 keep_trace=False)
+    b = pn.run_realtime(bare, Emulation(SC.plant, SC.sensor, SC.period_s), (0.1, 0.0), params,
+                        clock=clock)
+    assert b.reason == e.reason and b.samples == e.samples == 100
+    assert bare.sent == fake.sent and len(b.t_s) == len(b.latency_ns) == len(b.lateness_ns) == 0
 
 
 def test_realtime_loops_keep_running_through_enobufs() -> None:

@@ -238,6 +238,8 @@ class ControllerParams:
     supervision: Supervision = Supervision()
     on_actuator_fault: OnActuatorFault = OnActuatorFault.STOP
     skip_limit: float | None = None       # real time: stop (OVERRUN) past this fraction of skipped slots
+    keep_trace: bool = True         # the per-cycle trace (--trace, the summary's statistics); off
+                                    # for an unbounded run (a soak: about 80 B a cycle, 290 MB/h)
 
     def __post_init__(self) -> None:
         if not self.period_s > 0:
@@ -297,8 +299,13 @@ class ControllerRun:
     node: ControllerNode | None = None
     transport: dict[str, Any] = field(default_factory=dict)
     end_ns: int | None = None      # clock time the run ended (its safe stop / bring-down began)
+    keep_trace: bool = True        # False: _record counts the cycle and keeps nothing
+    cycles: int = 0                # cycles recorded (kept or not)
 
     def _record(self, k: int, sensor: Measurement, u: float, timing: CycleTiming) -> None:
+        self.cycles += 1
+        if not self.keep_trace:
+            return
         self.cycle.append(k)
         self.sample.append(sensor.sample)
         self.y.append(sensor.angle_rad)
@@ -318,7 +325,7 @@ class ControllerRun:
         node = self.node
         d: dict[str, Any] = {
             "node": "controller", "mode": self.mode.value, "bus": self.bus, "reason": self.reason,
-            "exit_code": self.exit_code, "cycles": len(self.cycle),
+            "exit_code": self.exit_code, "cycles": self.cycles,
             "lateness_us": stats_us(woke - sched), "compute_us": stats_us(self.compute_ns),
             "sensor_to_command_us": stats_us(tx - rx), "overruns": self.overruns,
             "skipped_slots": self.skipped, "stale_sensor_cycles": self.stale,
@@ -397,7 +404,8 @@ def _setup(transport: FrameTransport, params: ControllerParams, clock: Clock, mo
     if drive is None:
         drive = controller_drive(ActuatorConfig(), params.period_s, params.max_gap_samples)
     node = ControllerNode(params.sensor_timeout_ns, drive, params.supervision, events)
-    return node, ControllerRun(mode, transport.name, node=node), Tapped(transport, frames, clock.now_ns)
+    run = ControllerRun(mode, transport.name, node=node, keep_trace=params.keep_trace)
+    return node, run, Tapped(transport, frames, clock.now_ns)
 
 
 class _Hold:

@@ -123,6 +123,8 @@ class EmulatorParams:
     status_period_ns: int | None = None  # heartbeat period (default: the drive's)
     actuator: ActuatorConfig = ActuatorConfig()
     supervision: Supervision = Supervision()
+    keep_trace: bool = True           # real time: the per-sample trace and timing lists; off for
+                                      # an unbounded run (a soak: about 56 B a sample, 200 MB/h)
 
     def __post_init__(self) -> None:
         if self.period_ns <= 0:
@@ -160,10 +162,11 @@ class EmulatorRun:
     supervision: list[str] = field(default_factory=list)   # supervision trips, in order
     transport: dict[str, Any] = field(default_factory=dict)
     origin_ns: int | None = None     # realtime: clock time of plant t = 0 (the first RUN command)
+    untraced: int = 0                # realtime samples counted but not kept (keep_trace off)
 
     @property
     def samples(self) -> int:
-        return len(self.t_s)
+        return len(self.t_s) + self.untraced
 
     def metrics(self, yd: np.ndarray, force_limit_n: float | None = None) -> CaseMetrics:
         """ISE/IAE etc. of x1 - yd (yd sampled at the same times), as run_case computes them."""
@@ -404,6 +407,7 @@ def run_realtime(transport: FrameTransport, emulation: Emulation, x0: tuple[floa
         sched = FixedRateSchedule(period_ns, start)
         beat = HeartbeatSchedule(params.status_period_ns or node.heartbeat_period_ns, start)
         give_up = None if params.start_timeout_ns is None else start + params.start_timeout_ns
+        keep = params.keep_trace
         while True:
             if stop:
                 run.reason = f"stopped by {stop.reason}"
@@ -428,7 +432,8 @@ def run_realtime(transport: FrameTransport, emulation: Emulation, x0: tuple[floa
                 if origin is None and node.state is NodeState.RUNNING:
                     origin = t_rx
                     plant_at = 0
-                run.latency_ns.append(t_rx - sent_ns[cmd.sample & 0xFFFF])
+                if keep:
+                    run.latency_ns.append(t_rx - sent_ns[cmd.sample & 0xFFFF])
             watchdog(woke)
             sup.check(woke, plant_at)
             if woke < due:   # woken for the watchdog: say so at once
@@ -438,7 +443,8 @@ def run_realtime(transport: FrameTransport, emulation: Emulation, x0: tuple[floa
             # ---- the tick
             slot = sched.slot
             run.ticks += 1
-            run.lateness_ns.append(woke - due)
+            if keep:
+                run.lateness_ns.append(woke - due)
             integrate_to(due)
             if not _finite(x):
                 node.enter_safe(Fault.OUT_OF_RANGE, plant_at, NodeState.FAULT)
@@ -459,13 +465,16 @@ def run_realtime(transport: FrameTransport, emulation: Emulation, x0: tuple[floa
             if beat.due(t_sent, node.changed):
                 send(*node.status_frame(), budget)
             if origin is not None:
-                run.t_s.append(plant_at * 1e-9)
-                run.x1.append(x[0])
-                run.x2.append(x[1])
-                run.y.append(wire(y) if math.isfinite(y) else math.nan)
-                run.u.append(node.applied_force(plant_at))
-                if n is not None and len(run.t_s) >= n:
-                    run.reason = f"completed {len(run.t_s)} samples"
+                if keep:
+                    run.t_s.append(plant_at * 1e-9)
+                    run.x1.append(x[0])
+                    run.x2.append(x[1])
+                    run.y.append(wire(y) if math.isfinite(y) else math.nan)
+                    run.u.append(node.applied_force(plant_at))
+                else:
+                    run.untraced += 1
+                if n is not None and run.samples >= n:
+                    run.reason = f"completed {run.samples} samples"
                     break
             elif give_up is not None and t_sent >= give_up:
                 run.reason = "no command within the start timeout"

@@ -433,7 +433,8 @@ class LoopSetup:
     log_path: Path | None = None
     drop_command: int | None = None     # drop a COMMAND this many samples into the loop
     drop_sensor: int | None = None      # the peer drops a SENSOR this many samples in
-    keep_samples: bool = True           # keep per-SENSOR stamps for the transit (short runs)
+    keep_samples: bool = True           # per-SENSOR stamps for the transit and the plant's
+                                        # per-sample trace (short runs; a soak keeps neither)
     timeout_ms: float = 100.0           # sensor timeout of the loop = watchdog of the plant
     controller: Any = None              # built before the real-time settings (else built here)
 
@@ -470,6 +471,8 @@ class Peer:
             argv += ["--cpu", str(c)]
         if setup.keep_samples:
             argv += ["--sent", str(self.sent_path)]
+        else:
+            argv += ["--no-trace"]
         if setup.drop_sensor is not None:
             argv += ["--drop-sensor", str(setup.drop_sensor)]
         argv += ["--watchdog-ms", repr(setup.timeout_ms)]
@@ -535,7 +538,8 @@ def run_loop(stage: Stage, p: JitterParams, setup: LoopSetup, workdir: Path, *,
                           f"study's period {p.period_ns} ns")
     params = cn.ControllerParams(RunMode.REALTIME, scenario.period_s, p.cycles,
                                  round(setup.timeout_ms * 1e6), phase=p.phase,
-                                 sensor_wait_ns=round(p.sensor_wait * p.period_ns))
+                                 sensor_wait_ns=round(p.sensor_wait * p.period_ns),
+                                 keep_trace=False)   # the probe keeps histograms: flat memory
     drop = None if setup.drop_command is None else DropRule(COMMAND_ID, setup.drop_command)
     kind = "echo" if stage is Stage.ECHO else "plant"
     peer = Peer(kind, setup, p.period_ns, p.priority, p.cpu, workdir)

@@ -94,7 +94,8 @@ def run_plant(tap: Tap, scenario: Any, args: argparse.Namespace, period_ns: int,
                          ServoParams.of(scenario.actuator, safety.watchdog_ns, safety.ramp_ns),
                          ServoRunParams(period_ns, False), stop=stop).summary()
     from hil.nodes import plant as pn
-    params = pn.EmulatorParams(RunMode.REALTIME, period_ns, None, safety, actuator=scenario.actuator)
+    params = pn.EmulatorParams(RunMode.REALTIME, period_ns, None, safety, actuator=scenario.actuator,
+                               keep_trace=not args.no_trace)
     return pn.run_realtime(tap, emulation, x0, params, stop=stop).summary()
 
 
@@ -130,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report", required=True, metavar="FILE.json")
     ap.add_argument("--sent", metavar="FILE.npy", help="write (sample, send time ns) of each SENSOR")
     ap.add_argument("--ready", metavar="FILE", help="touch FILE once the bus is open")
+    ap.add_argument("--no-trace", action="store_true",
+                    help="keep no per-sample trace (a soak: memory stays flat)")
     args = ap.parse_args(argv)
     scenario, fd = _load_plant(args) if args.kind == "plant" else (None, False)
     stop = StopFlag()
