@@ -295,6 +295,20 @@ def test_the_closed_loop_runs_on_every_actuator_with_its_own_frames(tmp_path: Pa
 
 @pytest.mark.slow
 @netns
+def test_a_soak_on_a_protocol_without_sample_numbers_claims_no_frame_count(tmp_path: Path) -> None:
+    """CiA 402 carries no sample numbers: the soak runs, keeps no zero-frame table that would
+    pass a lost-frame check it cannot make, and says why."""
+    rc = main(["soak", "--actuator", "cia402", "--duration", "2s", "--timeout-ms", "10000",
+               "--rt-priority", "off", "--fallback", "netns", "--quiet", "--out", str(tmp_path)])
+    doc = json.loads((tmp_path / "soak.json").read_text())
+    assert rc == 0 and doc["loop"]["cycles"] > 0
+    assert not doc["loop"].get("frames")
+    assert [r["key"] for r in doc["budget"]["rows"]] == ["incomplete"]
+    assert any("not counted" in n for n in doc["loop"]["notes"])
+
+
+@pytest.mark.slow
+@netns
 def test_soak_detects_frames_dropped_on_purpose(tmp_path: Path) -> None:
     rc = main(["soak", "--duration", "3s", "--progress-s", "1",
                "--drop-sensor", "200", "--drop-command", "300", "--timeout-ms", "10000",

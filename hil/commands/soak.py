@@ -14,7 +14,9 @@ series), soak.png (memory, log size and worst lateness over time), soak.mcap (hi
 
 Exit status: 1 when any frame was lost (either direction), the loop ended early (no SENSOR
 for --timeout-ms) or a --budget limit was exceeded (lost=0 and incomplete=0 are always in
-force); 0 otherwise; 2 on a configuration error, before anything runs.
+force; frames are counted by the bench protocol's sample numbers, so on another --actuator
+the lost-frame check does not apply and the table says so); 0 otherwise; 2 on a
+configuration error, before anything runs.
 --drop-sensor N / --drop-command N drop one frame on purpose, N samples into the loop, to
 check that the accounting sees it.
 """
@@ -133,10 +135,11 @@ def run(args: argparse.Namespace) -> int:
                    "plant_rss_mb_first": first["rss_plant_mb"],
                    "plant_rss_mb_last": last["rss_plant_mb"], "log_mb": last["log_mb"]},
         "series": res.series, "log": None if log_path is None else str(log_path)}
-    lost = loop.lost()
+    lost = loop.lost()      # None: the actuator's protocol has no sample numbers to count by
     measures = jt.budget_measures(loop)
+    always = (("lost", 0.0),) if lost is not None else ()
     rows = (budget.check(measures) if budget is not None else []) + \
-        jt.Budget((("lost", 0.0), ("incomplete", 0.0))).check(measures)
+        jt.Budget(always + (("incomplete", 0.0),)).check(measures)
     doc["budget"] = {"rows": rows, "ok": all(r["ok"] for r in rows)}
     (out / "soak.json").write_text(json.dumps(doc, indent=2, default=str) + "\n")
     sk.write_series_csv(out / "soak.csv", res.series)
@@ -149,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
             print(line)
         print(f"files: {out}/ (soak.json, soak.csv, soak.png"
               + (", soak.mcap" if log_path is not None else "") + ")")
-    ok = doc["budget"]["ok"] and lost == 0
+    ok = doc["budget"]["ok"] and not lost
     return 0 if ok else 1
 
 

@@ -596,7 +596,8 @@ def run_loop(stage: Stage, p: JitterParams, setup: LoopSetup, workdir: Path, *,
     r.peer = {k: v for k, v in peer_doc.items() if k not in ("streams", "sent")}
     r.streams["dropped_on_purpose"] = {"COMMAND": tap.dropped_on_purpose,
                                        "SENSOR": int(peer_doc.get("dropped_on_purpose", 0))}
-    if scenario.actuator.kind.value != "bench":
+    if scenario.actuator.kind.value != "bench":   # no sample numbers: nothing to count by
+        r.streams = {}
         r.notes.append(f"frames are counted by the bench protocol's sample numbers; the "
                        f"{scenario.actuator.kind.value} actuator's frames are not counted")
     if sent is not None and probe.samples:
