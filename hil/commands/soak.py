@@ -130,9 +130,12 @@ def run(args: argparse.Namespace) -> int:
         "scenario": scenario.name, "controller": scenario.controller.kind, "bus": bus,
         "period_ns": params.period_ns, "duration_s": seconds, "wall_s": res.wall_s,
         "rt_priority": prio, "cpu": args.cpu, "load": args.load, "loop": loop.as_dict(),
+        # the peak over the run: the last sample is taken after the loops let go of their data
         "memory": {"controller_rss_mb_first": first["rss_controller_mb"],
+                   "controller_rss_mb_peak": max(r["rss_controller_mb"] for r in res.series),
                    "controller_rss_mb_last": last["rss_controller_mb"],
                    "plant_rss_mb_first": first["rss_plant_mb"],
+                   "plant_rss_mb_peak": max(r["rss_plant_mb"] for r in res.series),
                    "plant_rss_mb_last": last["rss_plant_mb"], "log_mb": last["log_mb"]},
         "series": res.series, "log": None if log_path is None else str(log_path)}
     lost = loop.lost()      # None: the actuator's protocol has no sample numbers to count by
@@ -182,9 +185,9 @@ def final_table(doc: dict[str, Any]) -> list[str]:
     if any(dp.values()):
         lines.append(f"  dropped on purpose: {', '.join(f'{k} {v}' for k, v in dp.items())}")
     m = doc["memory"]
-    lines.append(f"\n  RSS controller {m['controller_rss_mb_first']:.1f} -> "
-                 f"{m['controller_rss_mb_last']:.1f} MB, plant {m['plant_rss_mb_first']:.1f} -> "
-                 f"{m['plant_rss_mb_last']:.1f} MB; log {m['log_mb']:.1f} MB")
+    lines.append(f"\n  RSS controller {m['controller_rss_mb_first']:.1f} -> peak "
+                 f"{m['controller_rss_mb_peak']:.1f} MB, plant {m['plant_rss_mb_first']:.1f} -> "
+                 f"peak {m['plant_rss_mb_peak']:.1f} MB; log {m['log_mb']:.1f} MB")
     for n in lp.get("notes", []):
         lines.append(f"  note: {n}")
     lines.append("  (expected: numbers on the bus, i.e. less those the sender never sent: slots it "
