@@ -68,7 +68,6 @@ CANFD_MAX_DLEN = 64
 CANFD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)   # the DLC codes' lengths
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
 TIMESPEC = struct.Struct("@ll")
-TIMEVAL = struct.Struct("@ll")          # SO_RCVTIMEO: seconds, microseconds
 ANCILLARY_SIZE = socket.CMSG_SPACE(TIMESPEC.size)
 
 
@@ -264,11 +263,7 @@ class CanTransport:
         self._sock: socket.socket | None = None
         self._udp: tuple[socket.socket, Any, int] | None = None
         self._drained = False   # the last non-blocking read found the socket empty
-        self._rcvtimeo_us = 0   # the socket's SO_RCVTIMEO now (0: never set)
         name = type(bus).__name__
-        # a blocking socket (no Python-level timeout) can wait in recvmsg itself, with the
-        # kernel's SO_RCVTIMEO: one system call where select + recvmsg are two
-        self._block = fast and sock is not None and sock.gettimeout() is None
         if fast and sock is not None and name == "SocketcanBus":
             self._sock = sock
         elif fast and sock is not None and name == "UdpMulticastBus":
@@ -394,16 +389,14 @@ class CanTransport:
             if frame is not None:
                 return frame
 
-    def _poll_socket(self, now: int, wait_us: int = 0) -> RxFrame | None:
+    def _poll_socket(self, now: int) -> RxFrame | None:
         sock = self._sock
         assert sock is not None
         stats = self.stats
         while True:
-            got = self._read(sock, CANFD_MTU, wait_us)
+            got = self._read(sock, CANFD_MTU)
             if got is None:
                 return None
-            if wait_us:     # it waited: the frame's receive time is now
-                now, wait_us = self.clock.now_ns(), 0
             cf, anc = got
             size = len(cf)
             is_fd = size == CANFD_MTU
@@ -428,20 +421,11 @@ class CanTransport:
             self._drained = False
             return RxFrame(can_id, data, now, self._stamp(anc, now), is_fd)
 
-    def _read(self, sock: socket.socket, size: int, wait_us: int = 0
-              ) -> tuple[bytes, list[tuple[int, int, bytes]]] | None:
-        """One recvmsg -> (data, ancillary data): non-blocking, or waiting up to ``wait_us``
-        (SO_RCVTIMEO, set only when it changes); None when the socket is (still) empty
+    def _read(self, sock: socket.socket, size: int) -> tuple[bytes, list[tuple[int, int, bytes]]] | None:
+        """One non-blocking recvmsg -> (data, ancillary data); None when the socket is empty
         (drained) or failed (counted)."""
         try:
-            if wait_us:
-                if wait_us != self._rcvtimeo_us:
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
-                                    TIMEVAL.pack(wait_us // 1_000_000, wait_us % 1_000_000))
-                    self._rcvtimeo_us = wait_us
-                data, anc, _flags, _addr = sock.recvmsg(size, ANCILLARY_SIZE)
-            else:
-                data, anc, _flags, _addr = sock.recvmsg(size, ANCILLARY_SIZE, socket.MSG_DONTWAIT)
+            data, anc, _flags, _addr = sock.recvmsg(size, ANCILLARY_SIZE, socket.MSG_DONTWAIT)
         except BlockingIOError:
             self._drained = True
             return None
@@ -462,16 +446,14 @@ class CanTransport:
                         return t if t < now else now
         return now
 
-    def _poll_udp(self, now: int, wait_us: int = 0) -> RxFrame | None:
+    def _poll_udp(self, now: int) -> RxFrame | None:
         assert self._udp is not None
         sock, _dest, size = self._udp
         stats = self.stats
         while True:
-            got = self._read(sock, size, wait_us)
+            got = self._read(sock, size)
             if got is None:
                 return None
-            if wait_us:     # it waited: the frame's receive time is now
-                now, wait_us = self.clock.now_ns(), 0
             blob, anc = got
             try:
                 msg = unpack_message(blob, check=True)
@@ -532,20 +514,6 @@ class CanTransport:
                         return frame
                     if end is not None and end <= now:
                         return None
-                if self._block and end is not None:
-                    # wait in the read itself, for a power of two of microseconds at most (so
-                    # that SO_RCVTIMEO seldom changes); a wait that ends early is taken again
-                    wait_us = 1 << (((end - now) // 1000).bit_length() - 1) if end - now >= 1000 \
-                        else 0
-                    if wait_us:
-                        frame = fast_poll(now, wait_us)
-                        if frame is not None:
-                            return frame
-                        now = clock.now_ns()
-                        if end <= now:
-                            return None
-                        read = False
-                        continue
                 try:
                     ready, _, _ = select.select([sock], [], [], None if end is None
                                                 else (end - now) * 1e-9)

@@ -298,8 +298,6 @@ class Counting:
     def recvmsg(self, *a):
         self.reads += 1
         return self.sock.recvmsg(*a)
-    def setsockopt(self, *a):
-        return self.sock.setsockopt(*a)
 sock, dest, size = fast._udp
 fast._udp = (Counting(sock), dest, size)
 while fast.poll(time.monotonic_ns()) is not None:
@@ -317,7 +315,6 @@ waited = fast.recv(5.0, time.monotonic_ns())
 out["after_drain"] = {"polled": polled is not None and polled.arbitration_id,
                       "waited": waited is not None and waited.arbitration_id,
                       "reads_for_wait": fast._udp[0].reads - reads0,
-                      "waited_in_the_read": fast._block and fast._rcvtimeo_us > 0,
                       "timed_out": fast.recv(0.05) is None}
 later.join()
 print(json.dumps(out))
@@ -332,8 +329,7 @@ def test_udp_multicast_fast_path_matches_python_can_in_a_private_namespace() -> 
     """The udp_multicast fast path (one non-blocking recvmsg per frame, python-can's own
     unpack_message) delivers and drops what python-can's recv() path does, and counts a
     datagram that is not python-can's format instead of failing; on a drained socket recv()
-    waits in the read itself (SO_RCVTIMEO: no read that would fail, no select), and recv(0)
-    still reads."""
+    waits before it reads (no read that would fail), and recv(0) still reads."""
     script = 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$@"'
     res = subprocess.run(["unshare", "--net", "--", "sh", "-c", script, "netns", sys.executable,
                           "-c", _UDP_SCRIPT], capture_output=True, text=True, timeout=120)
@@ -350,4 +346,4 @@ def test_udp_multicast_fast_path_matches_python_can_in_a_private_namespace() -> 
     assert slow["dropped"] == fast["dropped"] and slow["errors"] == fast["errors"]
     # recv on a drained socket selects first: one read for the frame it waited for
     assert out["after_drain"] == {"polled": 0x104, "waited": 0x105, "reads_for_wait": 1,
-                                  "waited_in_the_read": True, "timed_out": True}
+                                  "timed_out": True}
