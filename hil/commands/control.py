@@ -169,7 +169,6 @@ def run(args: argparse.Namespace) -> int:
 
     # ---- set up the log and progress, open the bus, then start (the bus last: a socket opened
     # before a slow set-up fills with a running stream's frames that the loop must then drain)
-    from hil.drives import ActuatorKind
     transport = None
     stop, rearm = StopFlag(), StopFlag()
     result = None
@@ -190,7 +189,7 @@ def run(args: argparse.Namespace) -> int:
                     stack.callback(progress.close)
                     sink = fanout(sink, progress)
                 _, transport, _ = open_transport(args, "hil control", realtime_now=False,
-                                                 fd=scenario.actuator.kind is ActuatorKind.MOTEUS)
+                                                 fd=scenario.actuator.can_fd)
 
                 def event(kind: str, message: str, code: int, cycle: int) -> None:
                     """A node event (fault, hold, re-arm): said at once and recorded in the log."""

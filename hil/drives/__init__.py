@@ -178,6 +178,11 @@ class ActuatorConfig:
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} must be a positive number, got {v!r}")
 
+    @property
+    def can_fd(self) -> bool:
+        """The protocol needs a CAN FD bus (moteus; its ids are extended)."""
+        return self.kind is ActuatorKind.MOTEUS
+
     def max_angle_step_rad(self, period_s: float, samples: int) -> float:
         """The largest plausible change of the angle over ``samples`` periods."""
         return self.max_rate_rad_s * period_s * samples + self.angle_tolerance_rad

@@ -545,7 +545,7 @@ def run_loop(stage: Stage, p: JitterParams, setup: LoopSetup, workdir: Path, *,
     peer = Peer(kind, setup, p.period_ns, p.priority, p.cpu, workdir)
     rec = None
     try:
-        fd = scenario.actuator.kind.value == "moteus"   # CAN FD, extended ids
+        fd = scenario.actuator.can_fd
         transport = open_bus(parse_bus(setup.bus), fd=fd, extended=fd)
         names = wire_frames(scenario.actuator, False).names
         tap = Tap(transport, MONOTONIC.now_ns, period_ns=p.period_ns, rx_ids=(SENSOR_ID,),

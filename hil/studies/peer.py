@@ -111,7 +111,7 @@ def _load_plant(args: argparse.Namespace) -> tuple[Any, bool]:
     importlib.import_module({ActuatorKind.CIA402: "hil.drives.cia402.runners",
                              ActuatorKind.MOTEUS: "hil.drives.moteus.runners"}
                             .get(kind, "hil.nodes.plant"))
-    return scenario, kind is ActuatorKind.MOTEUS
+    return scenario, scenario.actuator.can_fd
 
 
 def main(argv: list[str] | None = None) -> int:

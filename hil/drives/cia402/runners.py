@@ -181,13 +181,12 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
     last_sync_ns: int | None = None
     linger_until: int | None = None
     steps_done: int | None = None
-    now = now_ns()
+    now = latest[0] = now_ns()   # then: the last frame's receive time, else a fresh read
     try:
         while True:
             if stop:
                 run.reason = f"stopped by {stop.reason}"
                 break
-            latest[0] = now    # the last frame's receive time, else a fresh read
             if linger_until is not None and now >= linger_until:
                 run.reason = ("manager lost: heartbeat consumer timeout "
                               f"({(drive.consumer_time_ns() or 0) / 1e6:g} ms); drive "
@@ -228,14 +227,13 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
                     run.quick_stop_ns = t
                     linger_until = t + 2 * (drive.consumer_time_ns() or 0)
                 continue
-            now = rx.rx_ns
+            now = latest[0] = rx.rx_ns
             if rx.arbitration_id == P.SYNC_ID:
                 last_sync_ns = rx.rx_ns
                 if run.origin_ns is None:
                     run.origin_ns = rx.rx_ns
                 if params.fault_at_sample is not None and axis.k + 1 == params.fault_at_sample:
                     drive.fault(P.ERR_OVERCURRENT, axis.plant_ns)
-            latest[0] = rx.rx_ns
             axis.feed(rx.arbitration_id, rx.data, rx.rx_ns)
     finally:
         axis.stop()
