@@ -82,7 +82,10 @@ def run_pair(scenario_argv: Sequence[str], case: int, mode: str, bus: str, workd
              while_running: Callable[[subprocess.Popen[bytes], subprocess.Popen[bytes]], None]
              | None = None) -> PairResult:
     """Emulator + controller for one case; both processes are waited for (or stopped).
-    rt_priority: SCHED_FIFO of the controller; the emulator gets 10 more (at most 99).
+    rt_priority: SCHED_FIFO of both processes, the same for both: where they share a CPU (the
+    guest's one), a frame then wakes the other without preempting the one running, so a cycle is
+    not cut in two by the peer's work (the emulator 10 above the controller, as before 2026-12-25,
+    overran 3-15x as often at 1 kHz in the guest; README "Real time in the guest").
     on_progress: called with the controller's latest progress line (hil.progress) while it runs.
     while_running: called with (emulator, controller) once both are started, before the pair is
     waited for (a campaign applies its process faults to them there, by PID).
@@ -106,9 +109,8 @@ def run_pair(scenario_argv: Sequence[str], case: int, mode: str, bus: str, workd
     emu_steps = ["--steps", "0"] if mode == "realtime" else []   # after common: it wins
     emu_rt: list[str] = []
     ctl_rt: list[str] = []
-    if rt_priority is not None:   # the plant (the actuator's side) above the controller
-        ctl_rt = ["--rt-priority", str(rt_priority)]
-        emu_rt = ["--rt-priority", str(min(rt_priority + 10, 99))]
+    if rt_priority is not None:
+        ctl_rt = emu_rt = ["--rt-priority", str(rt_priority)]
     py = [sys.executable, "-m", "hil"]
     emu_cmd = [*py, "emulate", *scenario_argv, "--case", str(case), *common, *emu_steps, *emu_rt,
                "--start-timeout-s", "120", "--report", str(paths["emulator.json"]),

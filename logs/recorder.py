@@ -70,6 +70,8 @@ DEFAULT_CHUNK_BYTES = 512 * 1024
 DEFAULT_CHUNK_SECONDS = 1.0
 _POLL_S = 0.004               # writer-thread sleep when the queue is empty
 _BATCH = 16                   # items per writer-thread burst (the GIL is released between bursts)
+_WAKE_ITEMS = 32              # real time: a parked writer is woken when this many items wait
+_GUARD_NS = 200_000           # real time: the writer stops this long before the loop's next slot
 
 
 class _Event(NamedTuple):
@@ -263,6 +265,13 @@ class Recorder:
         self._stopping = False
         self._closed = False
         self._close_lock = threading.Lock()
+        # real time: the writer works in the loop's idle time, from a recorded cycle until shortly
+        # before the next slot (it holds the GIL while it encodes: a loop that wakes then waits)
+        self._period_ns = round(float(period_s) * 1e9)
+        self._guard_ns = min(_GUARD_NS, self._period_ns // 4)
+        self._idle_until: int | None = None   # monotonic ns; None: not paced (a simulation)
+        self._parked = False
+        self._go = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"hil-recorder:{self.path.name}", daemon=True)
         self._thread.start()
         _open_recorders.add(self)
@@ -270,7 +279,9 @@ class Recorder:
     # ---------------------------------------------------------------- control thread (cheap)
 
     def cycle(self, record: CycleRecord) -> None:
-        """Queue one CycleRecord; never blocks with on_full='drop' (a full queue counts a drop)."""
+        """Queue one CycleRecord; never blocks with on_full='drop' (a full queue counts a drop).
+        A real-time cycle (a scheduled time) opens the writer's window until shortly before the
+        next slot, and wakes a parked writer when items have gathered."""
         if len(self._q) < self._qmax:
             self._q.append(record)
         elif self._block and not self._closed:
@@ -278,6 +289,12 @@ class Recorder:
             self._q.append(record)
         else:
             self.dropped_cycles += 1
+        due = record[1][0]
+        if due:
+            self._idle_until = due + self._period_ns - self._guard_ns
+            if self._parked and len(self._q) >= _WAKE_ITEMS:
+                self._parked = False
+                self._go.set()
 
     def frame(self, timestamp_ns: int, arbitration_id: int, data: bytes, direction: str,
               is_extended_id: bool = False) -> None:
@@ -308,6 +325,22 @@ class Recorder:
         while len(self._q) >= self._qmax and self._thread.is_alive():
             time.sleep(0.0005)
 
+    def _may_write(self) -> bool:
+        """The writer may hold the GIL now: closing, not paced, in the real-time loop's idle
+        time, or no cycle recorded for two periods (a loop holding, or far behind)."""
+        until = self._idle_until
+        if until is None or self._stopping:
+            return True
+        late = time.monotonic_ns() - until
+        return late < 0 or late > 2 * self._period_ns
+
+    def _park(self) -> None:
+        """Wait to be woken by cycle() (paced), or _POLL_S."""
+        self._parked = True
+        self._go.wait(_POLL_S if self._idle_until is None else 20 * _POLL_S)
+        self._go.clear()
+        self._parked = False
+
     # ---------------------------------------------------------------- writer thread
 
     def _run(self) -> None:
@@ -324,24 +357,26 @@ class Recorder:
         mcap = self._mcap
         chunk_t0: float | None = None
         failed = False
+        may_write = self._may_write
         while True:
-            if not q:
-                if self._stopping:
+            if not q or not may_write():
+                if self._stopping and not q:
                     break
-                if chunk_t0 is not None and time.monotonic() - chunk_t0 >= self._chunk_seconds and not failed:
+                if chunk_t0 is not None and time.monotonic() - chunk_t0 >= self._chunk_seconds \
+                        and not failed and may_write():
                     try:
                         self._cut_chunk()
                     except Exception as e:  # noqa: BLE001 - reported by close()
                         self._failed(e)
                         failed = True
                     chunk_t0 = None
-                time.sleep(_POLL_S)
+                self._park()
                 continue
             hw = len(q)
             if hw > self._high_water:
                 self._high_water = hw
             for _ in range(_BATCH):
-                if not q:
+                if not q or not may_write():
                     break
                 item = q.popleft()
                 if failed:
@@ -387,14 +422,17 @@ class Recorder:
                     self._failed(e)
                     failed = True
                     self._count_drop(item)
-            if chunk_t0 is not None and not failed and time.monotonic() - chunk_t0 >= self._chunk_seconds:
+            if chunk_t0 is not None and not failed and time.monotonic() - chunk_t0 >= self._chunk_seconds \
+                    and may_write():
                 try:                       # flush by time even when the queue never empties
                     self._cut_chunk()
                 except Exception as e:  # noqa: BLE001 - reported by close()
                     self._failed(e)
                     failed = True
                 chunk_t0 = None
-            time.sleep(0)   # let a waiting control thread have the GIL between bursts
+            # let a waiting control thread have the GIL between bursts: sched_yield, not
+            # sleep(0), which sleeps the timer slack (~50-90 us; a timer interrupt in the guest)
+            os.sched_yield()
 
     def _failed(self, e: BaseException) -> None:
         """The writer thread could not write (disk full, ...): say so at once; the caller's loop goes
@@ -457,6 +495,7 @@ class Recorder:
                 blocked = True
             try:
                 self._stopping = True
+                self._go.set()
                 self._thread.join()
                 self._closed = True
                 self._qmax = 0             # late calls count as drops

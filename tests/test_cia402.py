@@ -477,3 +477,63 @@ def test_readme_protocol_table_is_generated_from_the_eds() -> None:
     from hil.drives.cia402.describe import describe_cia402
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert describe_cia402() in readme, "README: re-run python -m hil.drives.cia402.describe"
+
+
+class _LateTpdos:
+    """The emulator's transport with every TPDO sent ``delay_s`` after the drive sent it: the
+    answer to a SYNC then comes after the controller's wait for it (0.6 period) and before its
+    next wake-up, as where both processes share one CPU and the drive runs after the step."""
+
+    def __init__(self, inner: Any, delay_s: float) -> None:
+        self.inner, self.delay_s = inner, delay_s
+        self.timers: list[threading.Timer] = []
+
+    def send(self, can_id: int, data: bytes, deadline_ns: int | None = None) -> bool:
+        if can_id & 0x780 in (0x180, 0x280, 0x380, 0x480):
+            tm = threading.Timer(self.delay_s, self.inner.send, (can_id, data))
+            self.timers.append(tm)
+            tm.start()
+            return True
+        return bool(self.inner.send(can_id, data, deadline_ns))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
+@pytest.mark.parametrize("late", [False, True])
+def test_realtime_takes_only_the_answer_to_this_slots_sync_as_fresh(virtual_bus: Any, late: bool) -> None:
+    """A SYNC-paced real-time slot takes as fresh only TPDOs stamped after the wake-up that sent
+    its SYNC. With the drive's answers 0.8 period late, the set that came in before the wake-up
+    answers the last SYNC: every slot is stale (before 2026-12-25 each took it as fresh, and the
+    loop ran on samples 1.8 periods old without saying so). On time: no slot is stale. 50 ms
+    periods: the margins (0.2 period each side) hold on a loaded machine."""
+    sc = load_scenario("part-a", ["actuator.kind='cia402'", "period_s=0.05"])
+    period_ns = round(sc.period_s * 1e9)
+    emu_t = virtual_bus()
+    wrapped = _LateTpdos(emu_t, 0.8 * sc.period_s) if late else emu_t
+    stop, ready, out = StopFlag(), threading.Event(), {}
+    th = threading.Thread(target=lambda: out.setdefault("run", run_axis(
+        wrapped, Emulation(sc.plant, sc.sensor, sc.period_s), tuple(sc.cases[0].x0),
+        cia402_params(sc.actuator), AxisParams(period_ns), stop=stop, ready=ready.set)), daemon=True)
+    th.start()
+    assert ready.wait(10)
+    ctl_t = virtual_bus()
+    n = 30
+    params = cn.ControllerParams(RunMode.REALTIME, sc.period_s, n, 2_000_000_000)
+    try:
+        drive = controller_drive(sc.actuator, sc.period_s, params.max_gap_samples, sensor=sc.sensor)
+        run = cn.run_realtime(ctl_t, make_controller(sc), params, drive=drive)
+    finally:
+        stop.set("test end")
+        th.join(10)
+        for tm in getattr(wrapped, "timers", []):
+            tm.cancel()
+        ctl_t.close()
+        emu_t.close()
+    assert run.exit_code == 0, run.reason
+    stepped = len(run.u)
+    assert stepped >= n - 5, (stepped, run.reason)
+    if late:
+        assert run.stale >= stepped - 3, (run.stale, stepped)
+    else:
+        assert run.stale <= 2, (run.stale, stepped)

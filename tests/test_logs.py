@@ -554,3 +554,35 @@ def test_writer_failure_never_reaches_the_control_thread(tmp_path, monkeypatch, 
     assert st.cycles_written == 100 and st.dropped_cycles == 400 and "No space" in (st.error or "")
     assert len(read_cycles(p)["cycle"]) == 100
     assert read_run_info(p).end["writer_error"]
+
+
+def test_writer_keeps_out_of_the_real_time_loops_busy_part(tmp_path, records):
+    """In real time the writer thread works from a recorded cycle until shortly before the next
+    slot, not while the loop runs its cycle (it would hold the GIL the loop needs on its wake);
+    a loop that records no cycle for two periods (holding, far behind) no longer keeps it
+    out, and closing drains everything. A 1 s period keeps the clock reads far from the edges."""
+    from controller.model_file import load_model, model_to_dict
+    from hil.cycle import CycleTiming
+    from logs.recorder import Recorder
+
+    rec = Recorder(tmp_path / "rt.mcap", config_doc={"name": "t"}, model_doc=model_to_dict(load_model(None)),
+                   controller_kind="afwnc", n_theta_f=N_F, n_theta_g=N_G, period_s=1.0)
+    try:
+        r = records[0]
+        assert rec._may_write()                       # nothing recorded yet: not paced
+
+        def at(scheduled_ns: int) -> CycleRecord:
+            return r._replace(timing=CycleTiming(scheduled_ns, scheduled_ns, scheduled_ns,
+                                                 scheduled_ns, 0, False))
+
+        now = time.monotonic_ns()
+        rec.cycle(at(now))                            # a cycle just ran: idle until ~now + 1 s
+        assert rec._may_write()
+        rec.cycle(at(now - 1_000_000_000 + 100_000))  # the next slot is 100 us away
+        assert not rec._may_write()
+        rec.cycle(at(now - 5_000_000_000))            # nothing recorded for 4 s: not paced now
+        assert rec._may_write()
+        rec.cycle(at(now - 1_000_000_000 + 100_000))
+    finally:
+        st = rec.close()                              # closing writes what waits, window or not
+    assert st.cycles_written == 4 and st.dropped_cycles == 0

@@ -81,7 +81,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fallback", choices=FALLBACKS, default="auto",
                    help="what 'auto' does without vcan0 (default: %(default)s = guest, then netns)")
     p.add_argument("--rt-priority", default="auto", metavar="N|auto|off",
-                   help="SCHED_FIFO priority of the controller process (the emulator gets N+10); "
+                   help="SCHED_FIFO priority of the controller and emulator processes; "
                         "auto (default): 50 when the OS allows SCHED_FIFO (root, or "
                         "RLIMIT_RTPRIO), else off. When the demo re-runs itself in the UML guest, "
                         "the guest is pinned to one host CPU and, as root, runs at nice -20 there")
@@ -374,8 +374,8 @@ def _demo(args: argparse.Namespace, scenario: Any, model: Any, bus: str, bus_tex
     info(f"hil demo: bus {bus_text}")
     prio = _rt_priority(args.rt_priority)
     if "realtime" in modes:
-        info("hil demo: real-time runs " + (f"under SCHED_FIFO (controller {prio}, emulator "
-                                            f"{min(prio + 10, 99)})" if prio is not None
+        info("hil demo: real-time runs " + (f"under SCHED_FIFO {prio} (controller and "
+                                            "emulator)" if prio is not None
                                             else "without SCHED_FIFO (not permitted or off)")
              + "; watchdog and sensor timeout 100 ms")
     # Inside the UML guest a real-time pair holds 2 ms, not 1 ms (hil.guest.GUEST_REALTIME_PERIOD_S):

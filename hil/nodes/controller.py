@@ -717,11 +717,12 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
         hold: _Hold | None = None
         last_used = -1                  # bus stamp of the measurement the last step used
 
-        def wait_fresh(until: int, now: int) -> None:
-            """Frames until this slot's measurement is in, or until ``until``; ``now``: the
-            wake-up, then each frame's own receive time (no clock read of its own: one is a
-            system call in the guest; an early ``now`` only lengthens a wait that times out)."""
-            while not node.fresh and now < until:
+        def wait_fresh(until: int, now: int, since: int | None = None) -> None:
+            """Frames until this slot's measurement is in (stamped at ``since`` or later when
+            given), or until ``until``; ``now``: the wake-up, then each frame's own receive time
+            (no clock read of its own: one is a system call in the guest; an early ``now`` only
+            lengthens a wait that times out)."""
+            while not (node.fresh and (since is None or node.sensor_ns >= since)) and now < until:
                 rx = recv((until - now) * 1e-9, now)
                 if rx is None:       # the deadline passed (or the socket failed: counted)
                     return
@@ -748,8 +749,11 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
                 if rx is None:
                     break
                 node.on_frame(rx)
-            if sync_paced:   # the TPDOs answer this slot's SYNC: wait for them, at most 0.6 period
-                wait_fresh(due + period_ns * 6 // 10, woke)
+            if sync_paced:
+                # the answer to this slot's SYNC (or query), sent after the wake-up: an answer
+                # to the last one, stamped before it, is not it (where both processes share a
+                # CPU the last answer can come in only after the last step), at most 0.6 period
+                wait_fresh(due + period_ns * 6 // 10, woke, woke)
                 if node.sensor is None:      # nothing yet: the first slots of the run
                     if beat.due(now_ns(), node.changed):
                         send_all(send, node.status_frames(), due + period_ns * 3 // 4)
@@ -780,7 +784,9 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
                 t2 = now_ns()
             else:
                 # fresh = a measurement the loop has not used, that arrived within the last period
-                if not fresh or m.stamp_ns == last_used or m.stamp_ns < due - period_ns:
+                # (SYNC-paced: that answers this slot's SYNC)
+                oldest = woke if sync_paced else due - period_ns
+                if not fresh or m.stamp_ns == last_used or m.stamp_ns < oldest:
                     run.stale += 1
                 last_used = m.stamp_ns
                 t0 = now_ns()

@@ -464,8 +464,8 @@ class Peer:
                 "--ready", str(ready)]
         for o in setup.overrides:
             argv += ["--set", o]
-        if priority is not None:      # the far end (the actuator's side) above the loop
-            argv += ["--rt-priority", str(min(priority + 10, 99))]
+        if priority is not None:      # the loop's own priority (hil.bench.run_pair says why)
+            argv += ["--rt-priority", str(priority)]
         c = other_cpu(cpu)
         if c is not None:
             argv += ["--cpu", str(c)]

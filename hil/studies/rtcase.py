@@ -37,7 +37,7 @@ RT_SENSOR_TIMEOUT_MS = 200.0  # ... and twice that for the controller; both far 
                               # stalls seen in a loaded CI guest
 SETTLE_MS = 500.0             # the emulator runs this long after the last timeout could expire
 START_WAIT_S = 120.0          # both processes start and lock within this (a loaded guest is slow)
-RT_PRIORITY = 50              # SCHED_FIFO of the controller (the plant +10) when we are root
+RT_PRIORITY = 50              # SCHED_FIFO of the controller and the plant when we are root
 RUNNER_PRIORITY = 70          # the monitor and the fault timer, above both nodes (they must see
                               # the first COMMAND and apply a fault on time on one loaded vCPU)
 
