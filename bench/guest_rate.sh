@@ -15,7 +15,7 @@ tmp=$(mktemp -d)
 for p in ${periods[*]}; do
   steps=$("$PY" -c "print(round(5 / $p))")
   "$PY" -m hil emulate part-a --mode realtime --steps 0 --set "period_s=$p" --watchdog-ms 100 \
-    --rt-priority 60 --report "$tmp/e.json" >"$tmp/e.log" 2>&1 &
+    --rt-priority 50 --report "$tmp/e.json" >"$tmp/e.log" 2>&1 &
   emu=$!
   "$PY" -m hil control part-a --no-log --mode realtime --steps "$steps" --set "period_s=$p" \
     --sensor-timeout-ms 100 --rt-priority 50 --report "$tmp/c.json" --quiet >"$tmp/c.log" 2>&1 \

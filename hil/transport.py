@@ -35,7 +35,7 @@ import select
 import socket
 import struct
 import time
-from collections import Counter
+from collections import Counter, deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
@@ -45,6 +45,7 @@ from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
 from hil.clock import MONOTONIC, Clock, MonotonicClock, wall_minus_monotonic_ns
 from hil.errors import TransportError
+from hil.mmsg import Ancillary, BatchReader, batch_reader
 
 AUTO = "auto"
 VCAN = "vcan0"
@@ -271,6 +272,14 @@ class CanTransport:
             dest = getattr(mc, "_send_destination", None)
             if dest is not None and getattr(mc, "timestamp_nanosecond", False):
                 self._udp = (sock, dest, int(getattr(mc, "max_buffer", 4096)))
+        # the fast paths drain with one recvmmsg for all the frames waiting (hil.mmsg): the
+        # frames it read wait in _pending
+        self._batch: BatchReader | None = None
+        self._pending: deque[tuple[bytes, Ancillary]] = deque()
+        if self._sock is not None:
+            self._batch = batch_reader(self._sock, CANFD_MTU, ANCILLARY_SIZE)
+        elif self._udp is not None:
+            self._batch = batch_reader(self._udp[0], self._udp[2], ANCILLARY_SIZE)
 
     def describe(self) -> str:
         extra = f", SO_RCVBUF {self.rcvbuf_bytes} B" if self.rcvbuf_bytes else ""
@@ -421,18 +430,32 @@ class CanTransport:
             self._drained = False
             return RxFrame(can_id, data, now, self._stamp(anc, now), is_fd)
 
-    def _read(self, sock: socket.socket, size: int) -> tuple[bytes, list[tuple[int, int, bytes]]] | None:
-        """One non-blocking recvmsg -> (data, ancillary data); None when the socket is empty
-        (drained) or failed (counted)."""
+    def _read(self, sock: socket.socket, size: int) -> tuple[bytes, Ancillary] | None:
+        """The next datagram -> (data, ancillary data); None when the socket is empty (drained)
+        or failed (counted). One non-blocking recvmmsg reads every datagram waiting (a drain of
+        n frames: two system calls, not n + 1); without recvmmsg, one recvmsg each. A batch that
+        did not fill up is not taken to mean the socket is still empty later: a caller that
+        polls again after other work must see what came in meanwhile."""
+        pending = self._pending
+        if pending:
+            return pending.popleft()
+        batch = self._batch
         try:
-            data, anc, _flags, _addr = sock.recvmsg(size, ANCILLARY_SIZE, socket.MSG_DONTWAIT)
+            if batch is None:
+                data, anc, _flags, _addr = sock.recvmsg(size, ANCILLARY_SIZE, socket.MSG_DONTWAIT)
+                return data, anc
+            got = batch.read()
         except BlockingIOError:
             self._drained = True
             return None
         except OSError as exc:
             self.stats.rx_errors[_error_kind(exc)] += 1
             return None
-        return data, anc
+        if got is None:
+            self._drained = True
+            return None
+        pending.extend(got)
+        return pending.popleft()
 
     def _stamp(self, anc: list[tuple[int, int, bytes]], now: int) -> int:
         """The SO_TIMESTAMPNS stamp of a recvmsg() on the monotonic clock (now when it has none

@@ -290,16 +290,14 @@ for name, t in (("fast", fast), ("slow", slow)):
             got.append([f.arbitration_id, f.data.hex(), 0 < now - f.stamp_ns < 5_000_000_000])
     out[name] = {"got": got, "dropped": dict(t.stats.rx_dropped), "errors": dict(t.stats.rx_errors)}
 # recv after a drain: it waits first (no read that would fail), a poll still reads
-class Counting:
-    def __init__(self, sock):
-        self.sock, self.reads = sock, 0
-    def fileno(self):
-        return self.sock.fileno()
-    def recvmsg(self, *a):
+class Counting:   # the system calls that read (one recvmmsg each)
+    def __init__(self, batch):
+        self.batch, self.reads, self.count = batch, 0, batch.count
+    def read(self):
         self.reads += 1
-        return self.sock.recvmsg(*a)
-sock, dest, size = fast._udp
-fast._udp = (Counting(sock), dest, size)
+        return self.batch.read()
+out["batched"] = fast._batch is not None
+fast._batch = Counting(fast._batch)
 while fast.poll(time.monotonic_ns()) is not None:
     pass
 raw.send(can.Message(arbitration_id=0x104, data=b"\x04", is_extended_id=False))
@@ -310,13 +308,20 @@ import threading
 later = threading.Timer(0.1, lambda: raw.send(can.Message(arbitration_id=0x105, data=b"\x05",
                                                           is_extended_id=False)))
 later.start()
-reads0 = fast._udp[0].reads
+reads0 = fast._batch.reads
 waited = fast.recv(5.0, time.monotonic_ns())
+reads_for_wait = fast._batch.reads - reads0
+later.join()
+# a poll after other work sees what came in meanwhile (the batch that read 0x105 did not fill
+# up: it emptied the socket then, not now)
+raw.send(can.Message(arbitration_id=0x106, data=b"\x06", is_extended_id=False))
+time.sleep(0.1)
+again = fast.poll(time.monotonic_ns())
 out["after_drain"] = {"polled": polled is not None and polled.arbitration_id,
                       "waited": waited is not None and waited.arbitration_id,
-                      "reads_for_wait": fast._udp[0].reads - reads0,
+                      "reads_for_wait": reads_for_wait,
+                      "polled_later": again is not None and again.arbitration_id,
                       "timed_out": fast.recv(0.05) is None}
-later.join()
 print(json.dumps(out))
 for b in (fast, slow, raw):
     b.shutdown() if b is raw else b.close()
@@ -326,16 +331,16 @@ for b in (fast, slow, raw):
 @pytest.mark.skipif(os.geteuid() != 0 or shutil.which("unshare") is None or shutil.which("ip") is None,
                     reason="needs root, unshare and ip for a private network namespace")
 def test_udp_multicast_fast_path_matches_python_can_in_a_private_namespace() -> None:
-    """The udp_multicast fast path (one non-blocking recvmsg per frame, python-can's own
-    unpack_message) delivers and drops what python-can's recv() path does, and counts a
-    datagram that is not python-can's format instead of failing; on a drained socket recv()
-    waits before it reads (no read that would fail), and recv(0) still reads."""
+    """The udp_multicast fast path (one non-blocking recvmmsg for the datagrams waiting,
+    python-can's own unpack_message) delivers and drops what python-can's recv() path does, and
+    counts a datagram that is not python-can's format instead of failing; on a drained socket
+    recv() waits before it reads (no read that would fail), and recv(0) still reads."""
     script = 'ip link set lo up && ip route add 224.0.0.0/4 dev lo && exec "$@"'
     res = subprocess.run(["unshare", "--net", "--", "sh", "-c", script, "netns", sys.executable,
                           "-c", _UDP_SCRIPT], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout.splitlines()[-1])
-    assert out["fast_path"] is True and out["slow_path"] is False
+    assert out["fast_path"] is True and out["slow_path"] is False and out["batched"] is True
     fast = out["fast"]
     # its own 0x102 is an echo; the other transport's 0x103 and the raw 0x101 are delivered
     assert fast["got"] == [[0x101, "01" * 8, True], [0x103, "03" * 4, True]]
@@ -346,4 +351,4 @@ def test_udp_multicast_fast_path_matches_python_can_in_a_private_namespace() -> 
     assert slow["dropped"] == fast["dropped"] and slow["errors"] == fast["errors"]
     # recv on a drained socket selects first: one read for the frame it waited for
     assert out["after_drain"] == {"polled": 0x104, "waited": 0x105, "reads_for_wait": 1,
-                                  "timed_out": True}
+                                  "polled_later": 0x106, "timed_out": True}
