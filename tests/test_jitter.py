@@ -32,7 +32,7 @@ from hil.studies.jitter import (
     parse_cyclictest,
     transit_histogram,
 )
-from hil.studies.sequence import SequenceTracker, on_the_bus
+from hil.studies.sequence import EVENT_MEMORY, SequenceTracker, on_the_bus
 
 DATA = Path(__file__).resolve().parent / "data"
 P = 1_000_000
@@ -170,6 +170,29 @@ def test_what_the_sender_never_sent_is_not_lost_on_the_bus() -> None:
     assert d["sender_accounted"] and d["expected"] == 9 - 2
 
 
+def test_sender_events_past_the_event_memory_still_account_the_window() -> None:
+    """A guest soak's controller skipped 844 052 slots in an hour: more gap events than the
+    sender keeps. The first and last halves are kept and the middle summed, so a receiver whose
+    window starts and ends among the kept ones is accounted exactly (before 2026-12-25 the
+    sender's record was cut at 100 000 events and the raw counts failed the soak); a window end
+    inside the summed middle keeps the raw counts and says so."""
+    def run(stop_at: int) -> dict[str, object]:
+        sender, receiver = SequenceTracker(P), SequenceTracker(P)
+        for i in range(120_000):                  # every other number skipped by the sender
+            seq, t = (2 * i) % 65536, 2 * i * P
+            sender.feed(seq, t)
+            if 10 <= i < stop_at and i != 70_000:   # 70 000: lost on the way
+                receiver.feed(seq, t + 10)
+        assert len(sender.gaps) == 119_999 > EVENT_MEMORY
+        return on_the_bus(receiver.window(), sender.events())
+
+    d = run(120_000 - 10)
+    assert d["sender_accounted"] and (d["lost"], d["not_sent_by_sender"]) == (1, 120_000 - 21)
+    d = run(60_000)
+    assert not d["sender_accounted"] and d["lost"] > 50_000
+
+
+# ------------------------------------------------------------------------ settings
 # ------------------------------------------------------------------------ settings
 
 def test_budget_parses_and_checks_both_ways() -> None:

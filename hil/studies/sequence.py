@@ -21,7 +21,59 @@ from hil.transport import FrameTransport, RxFrame, TransportStats
 WRAP = 1 << 16
 HALF = WRAP // 2
 GAP_MEMORY = 4096        # a missing number this far behind the newest is final: lost
-EVENT_MEMORY = 100_000   # gap / duplicate events kept with their times (then only counted)
+EVENT_MEMORY = 100_000   # gap / duplicate events kept with their times (the first and last half)
+
+
+class EventLog:
+    """Timed events (t_ns, n) in time order, in bounded memory: the first and the last
+    EVENT_MEMORY // 2 kept as they are, those between only summed (count, sum of n, time span),
+    so a window whose ends fall among the kept ones still sums exactly (``window_sum``)."""
+
+    __slots__ = ("keep", "head", "tail", "mid_count", "mid_sum", "mid_from_ns", "mid_to_ns")
+
+    def __init__(self, keep: int = EVENT_MEMORY // 2) -> None:
+        self.keep = keep
+        self.head: list[tuple[int, int]] = []
+        self.tail: deque[tuple[int, int]] = deque()
+        self.mid_count = self.mid_sum = 0
+        self.mid_from_ns: int | None = None
+        self.mid_to_ns: int | None = None
+
+    def add(self, t_ns: int, n: int = 1) -> None:
+        if len(self.head) < self.keep:
+            self.head.append((t_ns, n))
+            return
+        self.tail.append((t_ns, n))
+        if len(self.tail) > self.keep:
+            t, k = self.tail.popleft()
+            self.mid_count += 1
+            self.mid_sum += k
+            if self.mid_from_ns is None:
+                self.mid_from_ns = t
+            self.mid_to_ns = t
+
+    def __len__(self) -> int:
+        return len(self.head) + self.mid_count + len(self.tail)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"head": self.head, "tail": list(self.tail), "middle": {
+            "count": self.mid_count, "sum": self.mid_sum,
+            "from_ns": self.mid_from_ns, "to_ns": self.mid_to_ns}}
+
+
+def window_sum(doc: dict[str, Any], lo: int, hi: int) -> int | None:
+    """The sum of n over the events of an ``EventLog.as_dict()`` with lo < t <= hi; None when
+    lo or hi falls among the summed middle ones (not known exactly)."""
+    total = sum(int(n) for t, n in (*doc["head"], *doc["tail"]) if lo < t <= hi)
+    mid = doc["middle"]
+    if not mid["count"]:
+        return total
+    a, b = mid["from_ns"], mid["to_ns"]
+    if lo < a and b <= hi:
+        return total + int(mid["sum"])
+    if hi < a or b <= lo:
+        return total
+    return None
 
 
 class SequenceTracker:
@@ -33,7 +85,8 @@ class SequenceTracker:
     """
 
     __slots__ = ("period_ns", "received", "duplicated", "out_of_order", "late", "_hi", "_missing",
-                 "_order", "_lost_final", "_base_ns", "first", "last", "first_ns", "last_ns", "gaps", "dups")
+                 "_order", "_lost_final", "_base_ns", "first", "last", "first_ns", "last_ns", "gaps",
+                 "dups")
 
     def __init__(self, period_ns: int) -> None:
         if period_ns <= 0:
@@ -52,8 +105,8 @@ class SequenceTracker:
         self.last: int | None = None
         self.first_ns: int | None = None
         self.last_ns: int | None = None
-        self.gaps: list[tuple[int, int]] = []   # (time, numbers skipped) of each jump
-        self.dups: list[int] = []               # time of each duplicate
+        self.gaps = EventLog()     # (time, numbers skipped) of each jump
+        self.dups = EventLog()     # (time, 1) of each duplicate
 
     def feed(self, seq16: int, t_ns: int) -> None:
         hi = self._hi
@@ -72,8 +125,7 @@ class SequenceTracker:
                     gap = range(hi + 1, n)
                     self._missing.update(gap)
                     self._order.extend(gap)
-                    if len(self.gaps) < EVENT_MEMORY:
-                        self.gaps.append((t_ns, d - 1))
+                    self.gaps.add(t_ns, d - 1)
                 self._hi = n
                 self.received += 1
                 order, missing = self._order, self._missing
@@ -88,8 +140,7 @@ class SequenceTracker:
                 self.received += 1
             else:
                 self.duplicated += 1
-                if len(self.dups) < EVENT_MEMORY:
-                    self.dups.append(t_ns)
+                self.dups.add(t_ns)
                 self.last_ns = t_ns     # the window ends with the last frame of any kind
                 return
         self.last = self._hi
@@ -119,8 +170,7 @@ class SequenceTracker:
         return {**self.as_dict(), "first_ns": self.first_ns, "last_ns": self.last_ns}
 
     def events(self) -> dict[str, Any]:
-        full = len(self.gaps) >= EVENT_MEMORY or len(self.dups) >= EVENT_MEMORY
-        return {"gaps": self.gaps, "dups": self.dups, "truncated": full}
+        return {"gaps": self.gaps.as_dict(), "dups": self.dups.as_dict()}
 
 
 def on_the_bus(received: dict[str, Any], sent_events: dict[str, Any] | None) -> dict[str, Any]:
@@ -130,12 +180,14 @@ def on_the_bus(received: dict[str, Any], sent_events: dict[str, Any] | None) -> 
     was lost or duplicated on the way. Without the sender's events the raw counts stay."""
     d = {k: v for k, v in received.items() if k not in ("first_ns", "last_ns")}
     lo, hi = received.get("first_ns"), received.get("last_ns")
-    if sent_events is None or lo is None or hi is None or sent_events.get("truncated"):
-        # without all of the sender's events the raw counts stay (lost = gaps of any kind)
+    not_sent = repeated = None
+    if sent_events is not None and lo is not None and hi is not None:
+        not_sent = window_sum(sent_events["gaps"], lo, hi)
+        repeated = window_sum(sent_events["dups"], lo, hi)
+    if not_sent is None or repeated is None:
+        # without the sender's events over the window the raw counts stay (lost = gaps of any kind)
         d["sender_accounted"] = False
         return d
-    not_sent = sum(int(n) for t, n in sent_events["gaps"] if lo < t <= hi)
-    repeated = sum(1 for t in sent_events["dups"] if lo < t <= hi)
     d.update({"expected": int(received["expected"]) - not_sent,
               "lost": max(0, int(received["lost"]) - not_sent),
               "duplicated": max(0, int(received["duplicated"]) - repeated),
