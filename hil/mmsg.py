@@ -37,6 +37,7 @@ class _Mmsghdr(ctypes.Structure):
     _fields_ = [("msg_hdr", _Msghdr), ("msg_len", ctypes.c_uint)]
 
 
+MSG_WAITFORONE = getattr(socket, "MSG_WAITFORONE", 0x10000)
 _CMSG_HDR = struct.Struct("@Nii")          # cmsg_len (size_t), cmsg_level, cmsg_type
 _ALIGN = ctypes.sizeof(ctypes.c_size_t)
 
@@ -89,19 +90,21 @@ class BatchReader:
             hdr.msg_controllen = control
         self._used = 0          # headers the last call filled in (the kernel rewrote their lengths)
 
-    def read(self) -> list[tuple[bytes, Ancillary]] | None:
+    def read(self, wait: bool = False) -> list[tuple[bytes, Ancillary]] | None:
         """The datagrams waiting now (at most ``count``), in arrival order; None when there are
-        none. Raises OSError for any other failure (as socket.recvmsg would)."""
+        none. ``wait``: block until the first arrives (MSG_WAITFORONE; a blocking socket), bounded
+        by the socket's SO_RCVTIMEO; None when that passes or a signal comes. Raises OSError for
+        any other failure (as socket.recvmsg would)."""
         msgs = self._msgs
         for i in range(self._used):
             hdr = msgs[i].msg_hdr
             hdr.msg_controllen = self._control
             hdr.msg_flags = 0
-        n = _RECVMMSG(self._fd, msgs, self.count, socket.MSG_DONTWAIT, None)
+        n = _RECVMMSG(self._fd, msgs, self.count, MSG_WAITFORONE if wait else socket.MSG_DONTWAIT, None)
         if n < 0:
             self._used = 0
             err = ctypes.get_errno()
-            if err in (errno.EAGAIN, errno.EWOULDBLOCK):
+            if err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
                 return None
             raise OSError(err, os.strerror(err))
         self._used = n

@@ -69,6 +69,7 @@ CANFD_MAX_DLEN = 64
 CANFD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)   # the DLC codes' lengths
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
 TIMESPEC = struct.Struct("@ll")
+TIMEVAL = struct.Struct("@ll")                 # struct timeval (SO_RCVTIMEO)
 ANCILLARY_SIZE = socket.CMSG_SPACE(TIMESPEC.size)
 
 
@@ -193,7 +194,8 @@ class FrameTransport(Protocol):
 
     def send(self, arbitration_id: int, data: bytes, deadline_ns: int | None = None) -> bool: ...
 
-    def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None: ...
+    def recv(self, timeout_s: float | None, now_ns: int | None = None,
+             coarse: bool = False) -> RxFrame | None: ...
 
     def poll(self, rx_ns: int) -> RxFrame | None: ...
 
@@ -264,6 +266,7 @@ class CanTransport:
         self._sock: socket.socket | None = None
         self._udp: tuple[socket.socket, Any, int] | None = None
         self._drained = False   # the last non-blocking read found the socket empty
+        self._rcvtimeo: float | None = None   # SO_RCVTIMEO as last set (recv's coarse wait)
         name = type(bus).__name__
         if fast and sock is not None and name == "SocketcanBus":
             self._sock = sock
@@ -398,12 +401,14 @@ class CanTransport:
             if frame is not None:
                 return frame
 
-    def _poll_socket(self, now: int) -> RxFrame | None:
+    def _poll_socket(self, now: int | None, wait: bool = False) -> RxFrame | None:
+        """The next data frame from the socket; ``now`` None: its kernel stamp is its rx time
+        (``wait``: a blocking read, see recv's ``coarse``)."""
         sock = self._sock
         assert sock is not None
         stats = self.stats
         while True:
-            got = self._read(sock, CANFD_MTU)
+            got = self._read(sock, CANFD_MTU, wait)
             if got is None:
                 return None
             cf, anc = got
@@ -428,9 +433,10 @@ class CanTransport:
                 continue
             stats.rx_frames += 1
             self._drained = False
-            return RxFrame(can_id, data, now, self._stamp(anc, now), is_fd)
+            stamp = self._stamp(anc, now)
+            return RxFrame(can_id, data, stamp if now is None else now, stamp, is_fd)
 
-    def _read(self, sock: socket.socket, size: int) -> tuple[bytes, Ancillary] | None:
+    def _read(self, sock: socket.socket, size: int, wait: bool = False) -> tuple[bytes, Ancillary] | None:
         """The next datagram -> (data, ancillary data); None when the socket is empty (drained)
         or failed (counted). One non-blocking recvmmsg reads every datagram waiting (a drain of
         n frames: two system calls, not n + 1); without recvmmsg, one recvmsg each. A batch that
@@ -444,7 +450,7 @@ class CanTransport:
             if batch is None:
                 data, anc, _flags, _addr = sock.recvmsg(size, ANCILLARY_SIZE, socket.MSG_DONTWAIT)
                 return data, anc
-            got = batch.read()
+            got = batch.read(wait)
         except BlockingIOError:
             self._drained = True
             return None
@@ -457,17 +463,19 @@ class CanTransport:
         pending.extend(got)
         return pending.popleft()
 
-    def _stamp(self, anc: list[tuple[int, int, bytes]], now: int) -> int:
+    def _stamp(self, anc: list[tuple[int, int, bytes]], now: int | None) -> int:
         """The SO_TIMESTAMPNS stamp of a recvmsg() on the monotonic clock (now when it has none
-        or it is not plausible)."""
+        or it is not plausible; ``now`` None: the stamp as it is, the clock when there is none)."""
         if self._real_clock:
             for level, kind, value in anc:
                 if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
                     sec, nsec = TIMESPEC.unpack_from(value)
                     t = sec * 1_000_000_000 + nsec - self._wall_offset_ns
+                    if now is None:
+                        return t
                     if -1_000_000 <= now - t < 10_000_000_000:
                         return t if t < now else now
-        return now
+        return self.clock.now_ns() if now is None else now
 
     def _poll_udp(self, now: int) -> RxFrame | None:
         assert self._udp is not None
@@ -517,10 +525,23 @@ class CanTransport:
             return RxFrame(can_id, data, now, stamp, bool(msg.is_fd))
         return None
 
-    def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None:
+    def recv(self, timeout_s: float | None, now_ns: int | None = None,
+             coarse: bool = False) -> RxFrame | None:
         """The next data frame within timeout_s (None: wait forever, 0: poll). ``now_ns``: the
         caller's fresh clock read, saved here (in the User-Mode-Linux guest every clock read and
-        every socket call is a system call of 20-40 us)."""
+        every socket call is a system call of 20-40 us). ``coarse``: the timeout is only a safety
+        bound and may end up to a kernel tick late (10 ms in the guest, HZ=100); on a SocketCAN
+        socket the wait is then one blocking recvmmsg bounded by SO_RCVTIMEO (no select, which
+        arms a fine timer, and no clock read: the frame's rx time is its kernel stamp), elsewhere
+        as without it."""
+        if coarse and timeout_s != 0 and self._sock is not None and self._batch is not None \
+                and self._sock.gettimeout() is None:
+            if timeout_s != self._rcvtimeo:
+                us = 0 if timeout_s is None else max(1, int(timeout_s * 1e6))   # 0: no limit
+                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO,
+                                      TIMEVAL.pack(us // 1_000_000, us % 1_000_000))
+                self._rcvtimeo = timeout_s
+            return self._poll_socket(None, True)
         clock = self.clock
         stats = self.stats
         now = clock.now_ns() if now_ns is None else now_ns

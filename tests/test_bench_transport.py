@@ -293,9 +293,9 @@ for name, t in (("fast", fast), ("slow", slow)):
 class Counting:   # the system calls that read (one recvmmsg each)
     def __init__(self, batch):
         self.batch, self.reads, self.count = batch, 0, batch.count
-    def read(self):
+    def read(self, wait=False):
         self.reads += 1
-        return self.batch.read()
+        return self.batch.read(wait)
 out["batched"] = fast._batch is not None
 fast._batch = Counting(fast._batch)
 while fast.poll(time.monotonic_ns()) is not None:

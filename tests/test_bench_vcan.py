@@ -130,6 +130,39 @@ def test_vcan0_is_socketcan(vcan0: str) -> None:
     assert " vcan " in out or "\n    vcan" in out
 
 
+def test_a_coarse_wait_is_one_blocking_read_stamped_by_the_kernel(vcan0: str) -> None:
+    """recv(coarse=True) on SocketCAN (the SYNC-driven emulator's wait): a frame sent while it
+    waits comes back with its kernel stamp as its rx time (no clock read), a frame waiting is
+    returned at once, and with nothing to read it gives None only after its timeout."""
+    import threading
+
+    from hil.transport import BusSpec, open_bus
+
+    rx, tx = open_bus(BusSpec("socketcan", vcan0)), open_bus(BusSpec("socketcan", vcan0))
+    try:
+        t0 = time.monotonic_ns()
+        assert rx.recv(0.05, coarse=True) is None
+        assert time.monotonic_ns() - t0 >= 50_000_000     # never early; a kernel tick late at most
+        timer = threading.Timer(0.2, lambda: tx.send(0x123, b"\x01\x02"))
+        timer.start()
+        try:
+            got = rx.recv(5.0, coarse=True)
+        finally:
+            timer.join()
+        after = time.monotonic_ns()
+        assert got is not None and (got.arbitration_id, got.data) == (0x123, b"\x01\x02")
+        assert got.rx_ns == got.stamp_ns and t0 + 200_000_000 <= got.stamp_ns <= after
+        tx.send(0x124, b"\x03")
+        time.sleep(0.01)
+        t1 = time.monotonic_ns()
+        again = rx.recv(5.0, coarse=True)
+        assert again is not None and again.data == b"\x03" and time.monotonic_ns() - t1 < 1e9
+        assert rx.stats.rx_frames == 2
+    finally:
+        rx.close()
+        tx.close()
+
+
 # ------------------------------------------------------------------------------- lockstep
 
 def test_lockstep_over_vcan_is_bit_identical_to_the_simulation(vcan0: str, spawn: Any,

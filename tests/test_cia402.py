@@ -9,6 +9,7 @@ hil.drives but the shipped EDS files' paths.
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -480,37 +481,49 @@ def test_readme_protocol_table_is_generated_from_the_eds() -> None:
 
 
 class _LateTpdos:
-    """The emulator's transport with every TPDO sent ``delay_s`` after the drive sent it: the
-    answer to a SYNC then comes after the controller's wait for it (0.6 period) and before its
-    next wake-up, as where both processes share one CPU and the drive runs after the step."""
+    """The emulator's transport with every TPDO sent ``delay_s`` after the drive sent it, in
+    the order it sent them (one sender thread: timer threads could reorder them under load)."""
 
     def __init__(self, inner: Any, delay_s: float) -> None:
         self.inner, self.delay_s = inner, delay_s
-        self.timers: list[threading.Timer] = []
+        self.queue: queue.SimpleQueue[tuple[float, int, bytes] | None] = queue.SimpleQueue()
+        self.thread = threading.Thread(target=self._sender, daemon=True)
+        self.thread.start()
+
+    def _sender(self) -> None:
+        while (item := self.queue.get()) is not None:
+            at, can_id, data = item
+            time.sleep(max(at - time.monotonic(), 0.0))
+            self.inner.send(can_id, data)
 
     def send(self, can_id: int, data: bytes, deadline_ns: int | None = None) -> bool:
         if can_id & 0x780 in (0x180, 0x280, 0x380, 0x480):
-            tm = threading.Timer(self.delay_s, self.inner.send, (can_id, data))
-            self.timers.append(tm)
-            tm.start()
+            self.queue.put((time.monotonic() + self.delay_s, can_id, bytes(data)))
             return True
         return bool(self.inner.send(can_id, data, deadline_ns))
+
+    def close(self) -> None:
+        self.queue.put(None)
+        self.thread.join(10)
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.inner, name)
 
 
-@pytest.mark.parametrize("late", [False, True])
-def test_realtime_takes_only_the_answer_to_this_slots_sync_as_fresh(virtual_bus: Any, late: bool) -> None:
-    """A SYNC-paced real-time slot takes as fresh only TPDOs stamped after the wake-up that sent
-    its SYNC. With the drive's answers 0.8 period late, the set that came in before the wake-up
-    answers the last SYNC: every slot is stale (before 2026-12-25 each took it as fresh, and the
-    loop ran on samples 1.8 periods old without saying so). On time: no slot is stale. 50 ms
-    periods: the margins (0.2 period each side) hold on a loaded machine."""
+@pytest.mark.parametrize("delay", [0.0, 0.8, 1.2])
+def test_realtime_takes_only_the_answer_to_this_slots_sync_as_fresh(virtual_bus: Any, delay: float) -> None:
+    """A SYNC-paced real-time slot takes as fresh only the answer to its own SYNC: TPDOs stamped
+    after that SYNC left, carrying its counter. The CiA 402 drive's SYNC leaves at the end of
+    the cycle before, after the set-point (it acts at that SYNC), so a drive that answers 0.8
+    period late is on time (before 2026-12-26 the SYNC left at the wake-up and such a loop was
+    stale every cycle); 1.2 periods late, every answer comes after the next SYNC has left, and
+    only the counter (0x2002) says it answers the one before: every slot is stale (a rule by
+    arrival time alone would count them fresh). 50 ms periods: the margins (0.2 period) hold on
+    a loaded machine."""
     sc = load_scenario("part-a", ["actuator.kind='cia402'", "period_s=0.05"])
     period_ns = round(sc.period_s * 1e9)
     emu_t = virtual_bus()
-    wrapped = _LateTpdos(emu_t, 0.8 * sc.period_s) if late else emu_t
+    wrapped = _LateTpdos(emu_t, delay * sc.period_s) if delay else emu_t
     stop, ready, out = StopFlag(), threading.Event(), {}
     th = threading.Thread(target=lambda: out.setdefault("run", run_axis(
         wrapped, Emulation(sc.plant, sc.sensor, sc.period_s), tuple(sc.cases[0].x0),
@@ -526,14 +539,28 @@ def test_realtime_takes_only_the_answer_to_this_slots_sync_as_fresh(virtual_bus:
     finally:
         stop.set("test end")
         th.join(10)
-        for tm in getattr(wrapped, "timers", []):
-            tm.cancel()
+        if isinstance(wrapped, _LateTpdos):
+            wrapped.close()
         ctl_t.close()
         emu_t.close()
     assert run.exit_code == 0, run.reason
     stepped = len(run.u)
     assert stepped >= n - 5, (stepped, run.reason)
-    if late:
+    if delay > 1:
         assert run.stale >= stepped - 3, (run.stale, stepped)
     else:
         assert run.stale <= 2, (run.stale, stepped)
+
+
+def test_the_consumer_time_covers_a_slow_loops_heartbeat_and_a_shorter_one_is_refused() -> None:
+    """The manager's heartbeat goes out in a cycle: every 10 ms, or every cycle of a slower loop.
+    The real-time default consumer time is 50 ms or 3 such intervals; under 2 is a config error
+    (the drive would fault on heartbeats that come on time)."""
+    sc = load_scenario("part-a", ["actuator.kind='cia402'"])
+    fast = controller_drive(sc.actuator, 0.001, 100, sensor=sc.sensor)
+    slow = controller_drive(sc.actuator, 0.05, 100, sensor=sc.sensor)
+    assert (fast.consumer_time_ms, slow.consumer_time_ms) == (50, 150)   # type: ignore[attr-defined]
+    assert controller_drive(sc.actuator, 0.05, 100, sensor=sc.sensor,
+                            heartbeat_timeout_ms=100).consumer_time_ms == 100   # type: ignore[attr-defined]
+    with pytest.raises(ConfigError, match=r"--heartbeat-consumer-ms 60 .*50 ms"):
+        controller_drive(sc.actuator, 0.05, 100, sensor=sc.sensor, heartbeat_timeout_ms=60)

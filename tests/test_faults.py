@@ -60,7 +60,8 @@ class Scripted:
         i, d = self.inbox.pop(0)
         return RxFrame(i, d, rx_ns, rx_ns)
 
-    def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None:
+    def recv(self, timeout_s: float | None, now_ns: int | None = None,
+             coarse: bool = False) -> RxFrame | None:
         if self.inbox:
             return self.poll(self.clock.now_ns())
         if timeout_s:

@@ -77,3 +77,30 @@ def test_a_failure_other_than_empty_raises_oserror(pair) -> None:
     rx.close()
     with pytest.raises(OSError):
         reader.read()
+
+
+def test_a_waiting_read_blocks_until_the_first_datagram_or_the_receive_timeout(pair) -> None:
+    """read(wait=True): one blocking recvmmsg (MSG_WAITFORONE) that returns with the first
+    datagram and whatever else is waiting then, or None when SO_RCVTIMEO passes."""
+    import threading
+
+    rx, tx = pair
+    reader = batch_reader(rx, 64, CONTROL)
+    assert reader is not None
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("@ll", 0, 200_000))
+    t0 = time.monotonic()
+    assert reader.read(wait=True) is None               # nothing came: the receive timeout
+    assert time.monotonic() - t0 >= 0.19
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("@ll", 5, 0))
+    timer = threading.Timer(0.3, lambda: [tx.sendto(p, rx.getsockname()) for p in (b"a", b"b")])
+    t0 = time.monotonic()
+    timer.start()
+    try:
+        batch = reader.read(wait=True)
+    finally:
+        timer.join()
+    waited = time.monotonic() - t0
+    got = [d for d, _ in batch or []]
+    while (more := reader.read()) is not None:         # the second may come after the wake-up
+        got += [d for d, _ in more]
+    assert got == [b"a", b"b"] and 0.25 <= waited < 4.0, (got, waited)

@@ -75,7 +75,8 @@ class Bus:
             return RxFrame(fid, data, rx_ns, t)
         return None
 
-    def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None:
+    def recv(self, timeout_s: float | None, now_ns: int | None = None,
+             coarse: bool = False) -> RxFrame | None:
         now = self.clock.now_ns() if now_ns is None else now_ns
         if self.pending:
             t = self.pending[0][0]

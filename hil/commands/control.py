@@ -105,7 +105,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--heartbeat-consumer-ms", type=int, metavar="MS",
                    help="the drive's heartbeat consumer time 0x1016 for this controller: no "
                         "heartbeat for MS -> the drive faults and ramps the torque to zero "
-                        "(default 1000 in lockstep, 50 in real time; heartbeats every 10 ms)")
+                        "(default 1000 in lockstep; in real time 50, or 3 heartbeat intervals "
+                        "if longer; heartbeats every 10 ms, or every cycle if longer)")
     g.add_argument("--rearm", action="store_true",
                    help="a drive found in Fault at bring-up gets a fault reset (controlword bit 7); "
                         "without it the bring-up stops with the drive's error code")

@@ -33,7 +33,12 @@ The controller side, ``Drive``, in call order:
 ``begin_cycle(k) -> frames``
     Frames that open cycle k, sent by the runner before it waits for the measurement of k
     (CANopen: the SYNC the controller produces at the loop rate; it paces the drive's
-    synchronous PDOs). The bench: none (its plant paces the cycle with SENSOR).
+    synchronous PDOs). The bench: none (its plant paces the cycle with SENSOR). A drive
+    whose set-point takes effect only at the next SYNC (``sync_ends_cycle``: CiA 402's
+    cyclic synchronous modes) gets it in real time at the end of cycle k - 1, right after
+    the set-point: its answer comes in the loop's idle time, and the sample-to-actuation
+    delay is the same one period as with the SYNC at the wake-up (then the answer is waited
+    for inside the cycle). Its measurement's ``sample`` numbers the SYNC it answers.
 ``on_frame(rx) -> Measurement | None``
     Every received frame, at once, in arrival order (hot path: no allocation beyond the
     decoded frame). Validates it (E2E / lengths / counters; plausibility: an angle jump no
@@ -345,7 +350,8 @@ def controller_drive(config: ActuatorConfig, period_s: float, max_gap_samples: i
     """The controller-side drive for ``config.kind``; measurements more than max_gap_samples
     after the last one (or before it) are implausible. CiA 402 only: ``lockstep`` (map the
     emulator's SYNC counter), the drive's heartbeat consumer time (default 1000 ms in
-    lockstep, 50 ms in real time) and ``rearm`` (a fault reset at bring-up)."""
+    lockstep; in real time 50 ms, or 3 of the manager's heartbeat intervals if longer) and
+    ``rearm`` (a fault reset at bring-up)."""
     if config.kind is ActuatorKind.BENCH:
         from hil.drives.bench import BenchDrive
         return BenchDrive(config, period_s, max_gap_samples)
@@ -357,12 +363,19 @@ def controller_drive(config: ActuatorConfig, period_s: float, max_gap_samples: i
         from hil.drives.moteus.drive import MoteusDrive
         return MoteusDrive(config, period_s, lockstep=lockstep)
     from hil.drives.cia402.drive import Cia402Drive
-    ms = heartbeat_timeout_ms if heartbeat_timeout_ms is not None else (1000 if lockstep else 50)
+    cia = cia402_params(config)
+    # the loop sends its heartbeat in a cycle: every heartbeat period, or every cycle if longer
+    beat_ms = max(cia.heartbeat_period_ms, math.ceil(period_s * 1000))
+    ms = heartbeat_timeout_ms if heartbeat_timeout_ms is not None else \
+        (1000 if lockstep else max(50, 3 * beat_ms))
     if isinstance(ms, bool) or not isinstance(ms, int) or not 1 <= ms <= 0xFFFF:
         raise ConfigError(f"--heartbeat-consumer-ms must be an integer in 1..65535, got {ms!r}")
+    if ms < 2 * beat_ms:
+        raise ConfigError(f"--heartbeat-consumer-ms {ms} is under two of the manager's heartbeat "
+                          f"intervals ({beat_ms} ms: the heartbeat period, or the loop's period "
+                          f"if longer): the drive would fault on a heartbeat on time")
     units = (sensor or SensorParams()).counts_per_rev
-    return Cia402Drive(cia402_params(config), units, lockstep=lockstep,
-                       consumer_time_ms=ms, rearm=rearm)
+    return Cia402Drive(cia, units, lockstep=lockstep, consumer_time_ms=ms, rearm=rearm)
 
 
 def emulator_drive(config: ActuatorConfig, safety: SafetyParams,

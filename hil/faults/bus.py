@@ -284,7 +284,9 @@ class FaultyTransport:
                 return None
             self._ingest(rx, rx_ns)
 
-    def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None:
+    def recv(self, timeout_s: float | None, now_ns: int | None = None,
+             coarse: bool = False) -> RxFrame | None:
+        # coarse allows a late timeout: the injected delays keep their fine one
         clock = self.clock
         now = clock.now_ns() if now_ns is None else now_ns
         deadline = None if timeout_s is None else now + int(max(timeout_s, 0.0) * 1e9)

@@ -250,8 +250,9 @@ class Tapped:
                 frames(now_ns(), arbitration_id, data, "tx")
             return ok
 
-        def recv_(timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None:
-            rx = recv(timeout_s, now_ns)
+        def recv_(timeout_s: float | None, now_ns: int | None = None,
+                  coarse: bool = False) -> RxFrame | None:
+            rx = recv(timeout_s, now_ns, coarse)
             if rx is not None:
                 frames(rx.stamp_ns, rx.arbitration_id, rx.data, "rx")
             return rx

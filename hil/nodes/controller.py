@@ -716,18 +716,37 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
             SkipLimit(params.skip_limit, max(1, round(SKIP_WINDOW_S * 1e9 / period_ns)))
         hold: _Hold | None = None
         last_used = -1                  # bus stamp of the measurement the last step used
+        # a drive whose set-point acts at the next SYNC gets that SYNC at the end of the cycle
+        # (hil.drives, begin_cycle): its answer comes in the idle time, for the next wake-up
+        sync_last = sync_paced and getattr(drive, "sync_ends_cycle", False)
+        sync_tx: int | None = None      # when this slot's SYNC left (sync_last: the last cycle's end)
 
-        def wait_fresh(until: int, now: int, since: int | None = None) -> None:
-            """Frames until this slot's measurement is in (stamped at ``since`` or later when
-            given), or until ``until``; ``now``: the wake-up, then each frame's own receive time
-            (no clock read of its own: one is a system call in the guest; an early ``now`` only
-            lengthens a wait that times out)."""
-            while not (node.fresh and (since is None or node.sensor_ns >= since)) and now < until:
+        def answered(since: int | None, sample: int | None) -> bool:
+            """A measurement the loop has not used, stamped at ``since`` or later, for
+            ``sample`` (when given: the SYNC it answers)."""
+            m = node.sensor
+            return node.fresh and m is not None and (since is None or node.sensor_ns >= since) \
+                and (sample is None or m.sample == sample)
+
+        def wait_fresh(until: int, now: int, since: int | None = None,
+                       sample: int | None = None) -> None:
+            """Frames until this slot's measurement is in (see answered), or until ``until``;
+            ``now``: the wake-up, then each frame's own receive time (no clock read of its own:
+            one is a system call in the guest; an early ``now`` only lengthens a wait that times
+            out)."""
+            while not answered(since, sample) and now < until:
                 rx = recv((until - now) * 1e-9, now)
                 if rx is None:       # the deadline passed (or the socket failed: counted)
                     return
                 now = rx.rx_ns
                 node.on_frame(rx)
+
+        def next_sync(t: int) -> None:
+            """sync_last: the SYNC of the next slot to run, after this cycle's set-point."""
+            nonlocal sync_tx
+            if sync_last:
+                send_all(send, drive.begin_cycle(sched.slot), t + period_ns // 4)
+                sync_tx = t
 
         while True:
             slot, due, woke = sched.wait(clock)
@@ -743,22 +762,29 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
             if skips is not None and hold is None and (over := skips.ran(slot)) is not None:
                 node.fail(Fault.OVERRUN, f"the loop cannot hold its period: {over[0]} of the last "
                           f"{over[1]} slots skipped by overruns (--skip-limit {skips.fraction:g})")
-            send_all(send, drive.begin_cycle(slot), due + period_ns // 4)
-            while True:
-                rx = poll(woke)
-                if rx is None:
-                    break
-                node.on_frame(rx)
+            want = slot % mod if sync_last else None     # the sample this slot's SYNC asks for
+            if not sync_last or sync_tx is None:      # sync_last: the first slot only
+                send_all(send, drive.begin_cycle(slot), due + period_ns // 4)
+                sync_tx = woke
+            if not sync_last:     # its answer is usually in: the wait below reads it first
+                while True:
+                    rx = poll(woke)
+                    if rx is None:
+                        break
+                    node.on_frame(rx)
             if sync_paced:
-                # the answer to this slot's SYNC (or query), sent after the wake-up: an answer
-                # to the last one, stamped before it, is not it (where both processes share a
-                # CPU the last answer can come in only after the last step), at most 0.6 period
-                wait_fresh(due + period_ns * 6 // 10, woke, woke)
+                # the answer to this slot's SYNC (or query), sent after the wake-up (sync_last:
+                # at the end of the last cycle): an answer to an earlier one, stamped before
+                # it, is not it (where both processes share a CPU the last answer can come in
+                # only after the last step), until 0.6 period after the due time
+                wait_fresh(due + period_ns * 6 // 10, woke, sync_tx, want)
                 if node.sensor is None:      # nothing yet: the first slots of the run
                     if beat.due(now_ns(), node.changed):
                         send_all(send, node.status_frames(), due + period_ns * 3 // 4)
                     run.stale += 1
-                    sched.finish(now_ns())
+                    t2 = now_ns()
+                    sched.finish(t2)
+                    next_sync(t2)
                     continue
             # woken before this period's SENSOR: take it the moment it arrives (bounded wait)
             elif params.sensor_wait_ns and not node.fresh:
@@ -785,8 +811,9 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
             else:
                 # fresh = a measurement the loop has not used, that arrived within the last period
                 # (SYNC-paced: that answers this slot's SYNC)
-                oldest = woke if sync_paced else due - period_ns
-                if not fresh or m.stamp_ns == last_used or m.stamp_ns < oldest:
+                oldest = sync_tx if sync_paced and sync_tx is not None else due - period_ns
+                if not fresh or m.stamp_ns == last_used or m.stamp_ns < oldest or \
+                        (want is not None and m.sample != want):
                     run.stale += 1
                 last_used = m.stamp_ns
                 t0 = now_ns()
@@ -799,6 +826,7 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
             if beat.due(t2, node.changed):
                 send_all(send, node.status_frames(), budget)
             overran = sched.finish(t2)
+            next_sync(t2)
             if stepped:
                 timing = CycleTiming(due, woke, node.sensor_stamp_ns, t2, t1 - t0, overran)
                 run._record(slot, m, u, timing)

@@ -304,8 +304,9 @@ class Tap:
         self.poll_ns += self.now_ns() - t0
         return self._seen(rx)
 
-    def recv(self, timeout_s: float | None, now_ns: int | None = None) -> RxFrame | None:
-        rx = self._seen(self.inner.recv(timeout_s, now_ns))
+    def recv(self, timeout_s: float | None, now_ns: int | None = None,
+             coarse: bool = False) -> RxFrame | None:
+        rx = self._seen(self.inner.recv(timeout_s, now_ns, coarse))
         if rx is not None and rx.stamp_ns < rx.rx_ns:
             # the receive part of a frame waited for: from its arrival (or the call, when it
             # was already there) to the wake-up that read it (no clock read of its own)

@@ -222,6 +222,7 @@ class EmulatedDrive(_Device):
         _store(n, P.RATED_CURRENT, 0, p.rated_current_ma)
         _store(n, P.TORQUE_CONSTANT, 0, p.torque_constant_unm_per_a)
         self._rated = p.rated_torque_mnm
+        self._consumer_entry = _value(n, P.CONSUMER_HEARTBEAT, 1)   # kept by write(): judged per frame
         self.last_heartbeat_ns = None
 
     def read(self, index: int, sub: int) -> int | None:
@@ -258,6 +259,8 @@ class EmulatedDrive(_Device):
             if value <= 0:
                 raise SdoAbortedError(ABORT_VALUE_RANGE)
             self._rated = value
+        elif index == P.CONSUMER_HEARTBEAT and sub == 1:
+            self._consumer_entry = value
         elif index == P.INJECT_FAULT and value:
             self.fault(value, self.plant_ns)
 
@@ -323,7 +326,7 @@ class EmulatedDrive(_Device):
 
     def consumer_time_ns(self) -> int | None:
         """The 0x1016 entry for the manager, in ns (None: not configured)."""
-        entry = _value(self.node, P.CONSUMER_HEARTBEAT, 1)
+        entry = self._consumer_entry
         node_id, ms = (entry >> 16) & 0x7F, entry & 0xFFFF
         if not ms or node_id != self.params.manager_node_id:
             return None

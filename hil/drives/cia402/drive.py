@@ -50,6 +50,7 @@ class Cia402Drive:
 
     kind = ActuatorKind.CIA402
     paced_by = Pacing.SYNC
+    sync_ends_cycle = True     # cyclic synchronous torque: the set-point acts at the next SYNC
     sample_modulus = SAMPLE_MODULUS
 
     def __init__(self, params: Cia402Params, units_per_rev: int, *, lockstep: bool = False,
@@ -71,6 +72,7 @@ class Cia402Drive:
         self.drive_state: P.DriveState | None = None    # from the last TPDO1
         self._k = 0
         self._counter = 1
+        self._unsynced = False     # a set-point went out after the last SYNC
         self._got: dict[int, bytes] = {}
         self._hot: frozenset[int] = frozenset()
         self.emcy_seen = 0
@@ -107,8 +109,9 @@ class Cia402Drive:
             return
         beat = mgr.heartbeat_frame()
         io.send(*beat, time.monotonic_ns() + 20_000_000)
-        for f in self.begin_cycle(self._k + 1):   # the last set-point takes effect
-            io.send(*f, time.monotonic_ns() + 20_000_000)
+        if self._unsynced:        # the last set-point takes effect (unless its SYNC went out)
+            for f in self.begin_cycle(self._k + 1):
+                io.send(*f, time.monotonic_ns() + 20_000_000)
         mgr.start_notifier()
         try:
             mgr.controlword(P.CW_QUICK_STOP)
@@ -131,6 +134,7 @@ class Cia402Drive:
     def begin_cycle(self, k: int) -> Sequence[Frame]:
         self._k = k
         self._counter = k % SAMPLE_MODULUS + 1
+        self._unsynced = False
         self._got.clear()
         return ((P.SYNC_ID, bytes((self._counter,))),)
 
@@ -220,12 +224,14 @@ class Cia402Drive:
         cob, data, clamped = self.mgr.command_frame(force_n)
         if clamped:
             self.clamped["target_torque"] += 1
+        self._unsynced = True
         return ((cob, data),)
 
     def safe_setpoint(self, sample: int) -> Sequence[Frame]:
         if self.mgr is None or self.mgr.rpdo is None:
             return ()
         cob, data, _ = self.mgr.command_frame(0.0, P.CW_QUICK_STOP)
+        self._unsynced = True
         return ((cob, data),)
 
     def rearm(self, sample: int) -> Sequence[Frame]:
@@ -239,6 +245,7 @@ class Cia402Drive:
             return ()
         cw = _REARM_STEP.get(self.drive_state or S.FAULT, P.CW_QUICK_STOP)
         cob, data, _ = self.mgr.command_frame(0.0, cw)
+        self._unsynced = True
         return ((cob, data),)
 
     def hold(self) -> Sequence[Frame]:

@@ -8,7 +8,11 @@ pendulum one period and sends the TPDOs. In lockstep that makes a run bit-identi
 in-process one; in real time the controller's SYNC sets the plant's clock. When the drive is
 in a quick-stop or fault reaction and no SYNC comes for two periods (the manager is gone),
 the plant runs on by itself, one period per period of the clock, so the torque ramp goes on.
-The heartbeat consumer judges when the socket is drained, on the monotonic clock. The loop ends when the
+The heartbeat consumer judges when the socket is drained, on the monotonic clock. The loop waits
+for a frame in one blocking read whose timeout is only a safety bound and may end a kernel tick
+late (CanTransport.recv's ``coarse``: 10 ms in the guest, where a fine timeout is what a wait
+costs), so the consumer trips up to a tick after its time; in a ramp without SYNCs the wait is
+fine, one period per period. The loop ends when the
 manager takes the nodes out of operational after a run (exit 0), on SIGINT/SIGTERM (0), when
 no SYNC came within the start timeout (1), 2 consumer times after a heartbeat consumer
 timeout ("manager lost", 1), or 2 s after ``steps`` samples (0).
@@ -215,26 +219,31 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
                 elif now - steps_done >= STEPS_GRACE_NS:
                     run.reason = f"completed {params.steps} samples"
                     break
+            # a safety bound only (the SYNCs pace this loop), except in a ramp without SYNCs:
+            # one blocking read, up to a kernel tick late (10 ms in the guest)
             wait = 0.01 if last_sync_ns is None else period * 2e-9
-            rx = transport.recv(wait, now)
+            rx = transport.recv(wait, now, coarse=not ramping)
+            # the heartbeat consumer judges at the time of each frame, in the order they came
+            # (heartbeats queued during a stall of this process count before it), and when the
+            # socket is drained, on the monotonic clock: the nodes' own heartbeats (10 ms, from
+            # the broadcast manager's socket) keep a coarse wait from ever timing out
             if rx is None:
-                # the heartbeat consumer, once the socket is drained (heartbeats queued during
-                # a stall of this process count before it judges), on the monotonic clock
                 t = now = latest[0] = now_ns()
-                last_hb = drive.last_heartbeat_ns
-                if axis.poll(t):
-                    run.last_heartbeat_ns = last_hb
-                    run.quick_stop_ns = t
-                    linger_until = t + 2 * (drive.consumer_time_ns() or 0)
-                continue
-            now = latest[0] = rx.rx_ns
-            if rx.arbitration_id == P.SYNC_ID:
-                last_sync_ns = rx.rx_ns
-                if run.origin_ns is None:
-                    run.origin_ns = rx.rx_ns
-                if params.fault_at_sample is not None and axis.k + 1 == params.fault_at_sample:
-                    drive.fault(P.ERR_OVERCURRENT, axis.plant_ns)
-            axis.feed(rx.arbitration_id, rx.data, rx.rx_ns)
+            else:
+                t, now = rx.stamp_ns, rx.rx_ns
+                latest[0] = now
+                if rx.arbitration_id == P.SYNC_ID:
+                    last_sync_ns = rx.rx_ns
+                    if run.origin_ns is None:
+                        run.origin_ns = rx.rx_ns
+                    if params.fault_at_sample is not None and axis.k + 1 == params.fault_at_sample:
+                        drive.fault(P.ERR_OVERCURRENT, axis.plant_ns)
+                axis.feed(rx.arbitration_id, rx.data, rx.rx_ns)
+            last_hb = drive.last_heartbeat_ns
+            if last_hb is not None and axis.poll(t):
+                run.last_heartbeat_ns = last_hb
+                run.quick_stop_ns = t
+                linger_until = t + 2 * (drive.consumer_time_ns() or 0)
     finally:
         axis.stop()
         run.transport = transport.stats.as_dict()
