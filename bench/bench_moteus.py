@@ -9,7 +9,8 @@ Run: .venv/bin/python bench/bench_moteus.py [--seconds 20] [--rt-seconds 10] [--
                interleaved (goal: at most 2x);
              * per-cycle protocol work of both sides, median over many cycles: moteus = query
                (built once by the moteus library), the emulated servo's reply, parsed by the
-               library, the position command built by the library and decoded by the servo;
+               library's parse precompiled (hil.drives.moteus.compiled; its parse_reply beside it),
+               the position command built by the library and decoded by the servo;
                bench = SENSOR and COMMAND encoded and decoded with their E2E checks;
   vcan       1 kHz real time for --rt-seconds over SocketCAN vcan0 at the CAN FD MTU ('hil
              emulate' + 'hil control', both profiles, the User-Mode-Linux guest at a real-time
@@ -78,6 +79,20 @@ def _per_cycle_us(repeats: int) -> tuple[float, float]:
 
     moteus_cycle(0)
     res = [(median_us(moteus_cycle), median_us(bench_cycle)) for _ in range(3)]   # interleaved
+    # the reply parse alone: the library's parse_reply against its precompiled form
+    from moteus.protocol import parse_reply
+
+    from hil.drives.moteus.compiled import ReplyDecoder
+    (q,) = drive.begin_cycle(0)
+    reply = servo.handle(q[0], q[1], 0, 0).reply
+    assert reply is not None
+    dec = ReplyDecoder()
+    dec.decode(reply[1])
+    parse = [(median_us(lambda k: parse_reply(reply[1])), median_us(lambda k: dec.decode(reply[1])))
+             for _ in range(3)]
+    lib, ours = statistics.median(p[0] for p in parse), statistics.median(p[1] for p in parse)
+    print(f"reply parse: moteus.protocol.parse_reply {lib:.1f} us, precompiled "
+          f"(hil.drives.moteus.compiled) {ours:.1f} us, ratio {lib / ours:.1f}")
     return statistics.median(r[0] for r in res), statistics.median(r[1] for r in res)
 
 

@@ -6,6 +6,7 @@ independent client over it: tests/test_moteus_vcan.py."""
 from __future__ import annotations
 
 import math
+import struct
 import sys
 import threading
 import time
@@ -370,3 +371,78 @@ def test_readme_has_the_generated_protocol_table() -> None:
     from hil.drives.moteus.describe import describe_moteus
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     assert describe_moteus() in readme, "README: re-run python -m hil.drives.moteus.describe"
+
+
+def _reply_to_query(values: dict[int, float]) -> bytes:
+    """The emulated servo's reply to the drive's query (what a real servo sends: the queried
+    registers in the query's types, NOP-padded to a CAN FD length)."""
+    drive = MoteusDrive(load_scenario("part-a", ["actuator.kind='moteus'"]).actuator, 0.001)
+    (query,) = drive.begin_cycle(0)
+    req = R.parse_request(query[1])
+    return R.pad_fd(R.build_reply(tuple(req.reads), values))
+
+
+_FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=32)
+
+
+@given(pos=_FLOATS, vel=_FLOATS, torque=_FLOATS, pend=_FLOATS,
+       mode=st.integers(-128, 127), fault=st.integers(-128, 127), ms=st.integers(-2**31, 2**31 - 1))
+def test_the_precompiled_reply_parse_is_the_librarys(pos: float, vel: float, torque: float,
+                                                    pend: float, mode: int, fault: int, ms: int) -> None:
+    """hil.drives.moteus.compiled gives what moteus.protocol.parse_reply gives, register for
+    register and bit for bit (NaN and infinities included), once compiled from a first reply."""
+    from moteus.protocol import parse_reply
+
+    from hil.drives.moteus.compiled import ReplyDecoder
+
+    values = {int(Reg.MODE): mode, int(Reg.POSITION): pos, int(Reg.VELOCITY): vel,
+              int(Reg.TORQUE): torque, int(Reg.FAULT): fault, int(Reg.ENCODER_1_POSITION): pend,
+              int(Reg.ENCODER_1_VELOCITY): vel, int(Reg.MILLISECOND_COUNTER): ms}
+    dec = ReplyDecoder()
+    dec.decode(_reply_to_query({k: 0.0 for k in values}))       # compiles the framing
+    data = _reply_to_query(values)
+    ours, lib = dec.decode(data), parse_reply(data)
+    assert dec.compiled == 1 and list(ours) == list(lib)
+    assert [struct.pack("<d", float(v)) for v in ours.values()] == \
+        [struct.pack("<d", float(v)) for v in lib.values()]
+
+
+def test_a_reply_of_another_framing_goes_to_the_library_and_a_bad_one_raises_as_it() -> None:
+    from moteus.protocol import parse_reply
+
+    from hil.drives.moteus.compiled import ReplyDecoder
+
+    good = _reply_to_query({int(Reg.MODE): 10, int(Reg.POSITION): 0.5})
+    dec = ReplyDecoder()
+    assert dec.decode(good) == parse_reply(good) and dec.fallbacks == 1
+    other = bytes([0x21, int(Reg.MODE), 10]) + bytes(good[3:])  # one int8 block more in front
+    assert dec.decode(other) == parse_reply(other) and dec.fallbacks == 2
+    with_error = bytes([0x31, 0x05, 0x01]) + bytes(good)          # a read error: never compiled
+    assert dec.decode(with_error) == parse_reply(with_error) and dec.decode(with_error) == \
+        parse_reply(with_error) and dec.fallbacks == 4
+    truncated = bytes(good[:5])
+    with pytest.raises(Exception) as ours:
+        dec.decode(truncated)
+    with pytest.raises(Exception) as lib:
+        parse_reply(truncated)
+    assert type(ours.value) is type(lib.value)
+
+
+@given(force=st.floats(-40.0, 40.0) | st.sampled_from([0.0, -0.0, 1e-30, 39.999]),
+       lockstep=st.booleans())
+def test_the_precompiled_position_command_is_the_librarys(force: float, lockstep: bool) -> None:
+    """MoteusDrive.setpoint's frame = moteus.Controller.make_position's for the same torque
+    (position NaN, velocity 0, kp = kd = 0; with the query in lockstep), byte for byte."""
+    from hil.drives.moteus.drive import frame_of, query_resolution
+    from hil.drives.moteus.scaling import CLIENT_ID
+
+    act = load_scenario("part-a", ["actuator.kind='moteus'"]).actuator
+    drive = MoteusDrive(act, 0.001, lockstep=lockstep)
+    ((aid, data),) = drive.setpoint(force, 0)
+    f = min(max(force, -act.max_force_n), act.max_force_n)
+    lib = moteus.Controller(id=drive.servo_id, query_resolution=query_resolution(),
+                            source_can_id=CLIENT_ID)
+    want = frame_of(lib.make_position(position=math.nan, velocity=0.0,
+                                      feedforward_torque=act.torque_nm(f), kp_scale=0.0,
+                                      kd_scale=0.0, query=lockstep))
+    assert (aid, bytes(data)) == (want[0], bytes(want[1]))

@@ -1,7 +1,8 @@
 """moteus over CAN FD as a ``hil.drives.Drive`` (the controller node's side).
 
 The frames are built and parsed by the `moteus` library (``moteus.Controller.make_query`` /
-``make_position`` / ``make_stop``; replies by the command's ``parse``) and sent through the
+``make_position`` / ``make_stop``; replies by ``moteus.protocol.parse_reply``; the reply parse
+and the position command precompiled from the library's in hil.drives.moteus.compiled) and sent through the
 bench's transport, not moteus' own. The cycle is paced by the controller (``Pacing.SYNC``):
 
 * ``begin_cycle(k)``: a query (reply bit 0x8000 set): mode, position, velocity, torque,
@@ -47,6 +48,7 @@ from hil.drives import (
     Pacing,
 )
 from hil.drives.moteus.registers import Mode, Reg, fault_text, pad_fd, split_id
+from hil.drives.moteus.compiled import PositionCommand, ReplyDecoder
 from hil.drives.moteus.scaling import CLIENT_ID, TAU, clamp, moteus_link, servo_id_of
 from hil.errors import ConfigError
 from hil.protocol import Fault, NodeState
@@ -109,6 +111,11 @@ class MoteusDrive:
                                      source_can_id=CLIENT_ID)
         self._query_cmd = self.ctl.make_query()
         self._query = frame_of(self._query_cmd)
+        self._decode = ReplyDecoder().decode   # the library's parse, precompiled
+        # the set-point: position NaN, kp = kd = 0, the feedforward torque (the library's frame)
+        fixed = dict(position=math.nan, velocity=0.0, kp_scale=0.0, kd_scale=0.0, query=lockstep)
+        self._position = PositionCommand(self.ctl.make_position, **fixed)
+        self._position_id = frame_of(self.ctl.make_position(feedforward_torque=0.0, **fixed))[0]
         self._stop = frame_of(self.ctl.make_stop())
         self.reply_id = CAN_EFF_FLAG | self.servo_id << 8 | CLIENT_ID
         self.own_ids = frozenset({self._query[0], self._stop[0]})
@@ -154,7 +161,7 @@ class MoteusDrive:
                 self.rejects["BAD_ID"] += 1     # our servo, but a reply bit or prefix we never use
             return None                         # other devices on the bus: not ours
         try:
-            values = self._query_cmd.parse(ParseInput(aid & 0x1FFFFFFF, rx.data)).values
+            values = self._decode(rx.data)
             mode = int(values[int(Reg.MODE)])
             fault = int(values[int(Reg.FAULT)])
             angle_rev = values[int(PENDULUM_POSITION)]
@@ -205,12 +212,10 @@ class MoteusDrive:
             self.clamped["max_force_n"] += 1
             force_n = clamp(force_n, lim)
         self.commanded = True
-        cmd = self.ctl.make_position(position=math.nan, velocity=0.0,
-                                     feedforward_torque=self.config.torque_nm(force_n),
-                                     kp_scale=0.0, kd_scale=0.0, query=self.lockstep)
+        data = pad_fd(self._position.data(self.config.torque_nm(force_n)))
         if self.lockstep:
             self._queried = self._k + 1
-        return (frame_of(cmd),)
+        return ((self._position_id, data),)
 
     def safe_setpoint(self, sample: int) -> Sequence[Frame]:
         return (self._stop,)

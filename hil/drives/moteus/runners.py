@@ -9,11 +9,15 @@ Every frame goes to the servo (hil.drives.moteus.servo); its replies are sent at
   frame is answered with it): the run is bit-identical to ``hil sim --actuator moteus``
   whatever the timing. Queries alone never advance it.
 * realtime: the pendulum is held at x0 until the first position command, then advances one
-  period per period of the monotonic clock under the latest torque (zero-order hold); frames
-  are answered between the ticks; ticks missed in an overrun are skipped and counted
-  (``skipped_ticks``: the plant falls behind the clock rather than starve the controller).
+  period per period of the monotonic clock under the latest torque (zero-order hold). The
+  ticks are not waited for: before each frame is handled, the plant is advanced through every
+  tick due by the frame's arrival (its kernel stamp), in order, the watchdog judged at each
+  tick's time; a wait for frames is then one blocking read with a bound only (a fine timer is
+  what a wait costs in the guest). More than 20 ticks due at once (a stall of this process):
+  the older ones are skipped and counted (``skipped_ticks``: the plant falls behind the clock
+  rather than hold a reply up while it catches up).
 
-The watchdog is judged on the monotonic clock whenever the socket is drained. The loop ends
+The watchdog is also judged on the monotonic clock whenever the socket is drained. The loop ends
 on SIGINT/SIGTERM (exit 0), when no frame for this servo came within the start timeout (1),
 when the plant state goes non-finite (1), 2 s after the controller's last frame when that
 left the servo stopped (the controller's bring-down; 0), or, with ``steps``, at the first
@@ -43,6 +47,7 @@ from plant_emulator.emulation import Emulation
 
 STEPS_GRACE_NS = 2_000_000_000
 FAULT_DRIVER = 33                   # moteus fault code injected by --fault-at-sample
+CATCH_UP_TICKS = 20                 # realtime: plant periods integrated at once, at most
 
 
 @dataclass(frozen=True, slots=True)
@@ -186,24 +191,32 @@ def run_servo(transport: FrameTransport, emulation: Emulation, x0: tuple[float, 
                     now - last_rx_ns >= STEPS_GRACE_NS:
                 run.reason = "the controller stopped the servo and went quiet"
                 break
-            if next_tick is not None and now >= next_tick:        # realtime: the plant's clock
-                servo.check_watchdog(now, k * period)
-                if not advance():
-                    run.reason, run.exit_code = "plant state not finite", 1
-                    break
-                next_tick += period
-                now = now_ns()
-                if now >= next_tick:      # overrun: skip the missed ticks, never catch up in a burst
-                    missed = (now - next_tick) // period + 1
-                    run.skipped_ticks += missed
-                    next_tick += missed * period
-            wait = 0.05 if next_tick is None else max(next_tick - now, 0) * 1e-9
+            # realtime: the ticks are caught up when a frame comes (to its arrival) or the wait
+            # ends, so the loop needs no fine timer: its wait is a bound only
+            wait = 0.05 if next_tick is None else 2 * period * 1e-9
             due = servo.watchdog_deadline_ns()
             if due is not None:
                 wait = min(wait, max(due - now, 0) * 1e-9)
-            rx = transport.recv(wait, now)
+            rx = transport.recv(wait, now, coarse=True)
+            t = now_ns() if rx is None else rx.stamp_ns
+            if next_tick is not None and t >= next_tick:      # the plant's clock
+                due_ticks = (t - next_tick) // period + 1
+                if due_ticks > CATCH_UP_TICKS:     # a stall: skip, never hold replies up long
+                    run.skipped_ticks += due_ticks - CATCH_UP_TICKS
+                    next_tick += (due_ticks - CATCH_UP_TICKS) * period
+                    due_ticks = CATCH_UP_TICKS
+                finite = True
+                for _ in range(due_ticks):
+                    servo.check_watchdog(next_tick, k * period)
+                    finite = advance()
+                    next_tick += period
+                    if not finite:
+                        break
+                if not finite:
+                    run.reason, run.exit_code = "plant state not finite", 1
+                    break
             if rx is None:
-                now = now_ns()
+                now = t
                 servo.check_watchdog(now, k * period)
                 continue
             now = rx.rx_ns
@@ -227,8 +240,8 @@ def run_servo(transport: FrameTransport, emulation: Emulation, x0: tuple[float, 
                 if out.pending is not None:    # a command's query: the state after the advance
                     transport.send(*servo.answer(out.pending, k * period), rx.rx_ns + budget)
             elif next_tick is None and servo.mode is Mode.POSITION:
-                next_tick = now_ns() + period
-                run.origin_ns = rx.rx_ns
+                next_tick = rx.stamp_ns + period
+                run.origin_ns = rx.stamp_ns
     finally:
         run.transport = transport.stats.as_dict()
     return run
