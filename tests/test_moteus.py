@@ -432,7 +432,7 @@ def test_a_reply_of_another_framing_goes_to_the_library_and_a_bad_one_raises_as_
        lockstep=st.booleans())
 def test_the_precompiled_position_command_is_the_librarys(force: float, lockstep: bool) -> None:
     """MoteusDrive.setpoint's frame = moteus.Controller.make_position's for the same torque
-    (position NaN, velocity 0, kp = kd = 0; with the query in lockstep), byte for byte."""
+    (position NaN, velocity 0, kp = kd = 0, with the next query), byte for byte."""
     from hil.drives.moteus.drive import frame_of, query_resolution
     from hil.drives.moteus.scaling import CLIENT_ID
 
@@ -444,5 +444,5 @@ def test_the_precompiled_position_command_is_the_librarys(force: float, lockstep
                             source_can_id=CLIENT_ID)
     want = frame_of(lib.make_position(position=math.nan, velocity=0.0,
                                       feedforward_torque=act.torque_nm(f), kp_scale=0.0,
-                                      kd_scale=0.0, query=lockstep))
+                                      kd_scale=0.0, query=True))
     assert (aid, bytes(data)) == (want[0], bytes(want[1]))

@@ -33,12 +33,14 @@ The controller side, ``Drive``, in call order:
 ``begin_cycle(k) -> frames``
     Frames that open cycle k, sent by the runner before it waits for the measurement of k
     (CANopen: the SYNC the controller produces at the loop rate; it paces the drive's
-    synchronous PDOs). The bench: none (its plant paces the cycle with SENSOR). A drive
-    whose set-point takes effect only at the next SYNC (``sync_ends_cycle``: CiA 402's
-    cyclic synchronous modes) gets it in real time at the end of cycle k - 1, right after
-    the set-point: its answer comes in the loop's idle time, and the sample-to-actuation
-    delay is the same one period as with the SYNC at the wake-up (then the answer is waited
-    for inside the cycle). Its measurement's ``sample`` numbers the SYNC it answers.
+    synchronous PDOs). The bench: none (its plant paces the cycle with SENSOR). Where
+    ``sync_ends_cycle`` is set the real-time loop sends them at the end of cycle k - 1,
+    after the set-point, and its answer comes in the loop's idle time: CiA 402, whose
+    set-point acts at the next SYNC anyway (cyclic synchronous modes: the sample-to-
+    actuation delay is the same one period as with the SYNC at the wake-up, where the
+    answer was waited for inside the cycle); moteus, whose set-point carries the query
+    (begin_cycle then sends nothing). ``sample_is_slot``: a measurement's ``sample`` is the
+    slot whose SYNC it answers (CiA 402), so a late answer to an earlier one is told apart.
 ``on_frame(rx) -> Measurement | None``
     Every received frame, at once, in arrival order (hot path: no allocation beyond the
     decoded frame). Validates it (E2E / lengths / counters; plausibility: an angle jump no
@@ -448,8 +450,8 @@ def wire_frames(config: ActuatorConfig, lockstep: bool) -> WireFrames:
     HEARTBEAT (the manager's), DRIVE_HEARTBEAT, EMCY (the drive's); a lockstep sample is a SYNC.
     ODrive: Set_Input_Torque (motor axis), Get_Encoder_Estimates (the pendulum axis: the angle),
     Heartbeat and Set_Axis_State (motor axis); a sample is a Set_Input_Torque. moteus: COMMAND
-    (the position command; in lockstep it carries the query), REPLY (the servo's); a sample is
-    a COMMAND. Every protocol also names its set-point and measurement frames "setpoint" and
+    (the position command; it carries the next query, and has the query's id), REPLY (the
+    servo's); a sample is a COMMAND. Every protocol also names its set-point and measurement frames "setpoint" and
     "measurement", so one fault can be written for every actuator."""
     frames = _wire_frames(config, lockstep)
     setpoint, measurement = _ALIASED[config.kind.value]
@@ -495,7 +497,7 @@ def _wire_frames(config: ActuatorConfig, lockstep: bool) -> WireFrames:
     from hil.drives.moteus.scaling import CLIENT_ID, servo_id_of
     from hil.transport import CAN_EFF_FLAG
     sid = servo_id_of(config)
-    command = CAN_EFF_FLAG | (0x8000 if lockstep else 0) | CLIENT_ID << 8 | sid
+    command = CAN_EFF_FLAG | 0x8000 | CLIENT_ID << 8 | sid    # it carries the next query
     names = {"COMMAND": command, "REPLY": CAN_EFF_FLAG | sid << 8 | CLIENT_ID}
 
     def forge_command(aid: int, real: bytes, force_n: float) -> bytes:

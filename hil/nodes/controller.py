@@ -762,7 +762,8 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
             if skips is not None and hold is None and (over := skips.ran(slot)) is not None:
                 node.fail(Fault.OVERRUN, f"the loop cannot hold its period: {over[0]} of the last "
                           f"{over[1]} slots skipped by overruns (--skip-limit {skips.fraction:g})")
-            want = slot % mod if sync_last else None     # the sample this slot's SYNC asks for
+            # the sample this slot's SYNC asks for (a drive whose answer carries it)
+            want = slot % mod if sync_last and getattr(drive, "sample_is_slot", False) else None
             if not sync_last or sync_tx is None:      # sync_last: the first slot only
                 send_all(send, drive.begin_cycle(slot), due + period_ns // 4)
                 sync_tx = woke

@@ -51,6 +51,7 @@ class Cia402Drive:
     kind = ActuatorKind.CIA402
     paced_by = Pacing.SYNC
     sync_ends_cycle = True     # cyclic synchronous torque: the set-point acts at the next SYNC
+    sample_is_slot = True      # a measurement's sample is the slot whose SYNC it answers
     sample_modulus = SAMPLE_MODULUS
 
     def __init__(self, params: Cia402Params, units_per_rev: int, *, lockstep: bool = False,

@@ -85,11 +85,12 @@ def compile_framing(data: bytes) -> _Layout | None:
             return None
         typ, count = (cmd >> 2) & 0x3, cmd & 0x3
         if count == 0:
-            count, i = _framing_varuint(data, i, framing, fmt)
-            if count is None:
+            counted, i = _framing_varuint(data, i, framing, fmt)
+            if counted is None:
                 return None
-            if count == 0:            # an empty block: no register follows
+            if counted == 0:          # an empty block: no register follows
                 continue
+            count = counted
         reg, i = _framing_varuint(data, i, framing, fmt)
         if reg is None:
             return None

@@ -62,9 +62,10 @@ def describe_moteus() -> str:
     assert reply is not None
     rows = ["| Frame | Id (29 bit) | Direction | When | Bytes | Subframe | Registers | Example bytes |",
             "|---|---|---|---|---|---|---|---|"]
-    rows += _rows("query", q_id, "controller → servo", "begin of every cycle (reply bit 0x8000)", q)
+    rows += _rows("query", q_id, "controller → servo", "the first slot's, alone (reply bit 0x8000)", q)
     rows += _rows("reply", reply[0], "servo → controller", "answers the query", reply[1])
-    rows += _rows("command", c_id, "controller → servo", "after the step: 10 N = 0.5 N·m", c)
+    rows += _rows("command", c_id, "controller → servo",
+                  "after the step: 10 N = 0.5 N·m, with the next slot's query", c)
     rows += _rows("stop", s_id, "controller → servo", "safe set-point, re-arm, bring-down", s)
     rows += ["", "Ids: destination | 0x8000 (reply requested) | source << 8 (the controller is "
              "source 0, the servo `actuator.node_id`, default 1; 0x7F broadcasts), sent as 29-bit "

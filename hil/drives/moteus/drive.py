@@ -12,10 +12,13 @@ bench's transport, not moteus' own. The cycle is paced by the controller (``Paci
   counter / period): the emulated servo's clock is the plant's, so in lockstep a late
   duplicate reply (to a re-sent query) is recognised and dropped, never stepped on;
 * ``setpoint``: a position-mode command with position NaN, kp_scale = kd_scale = 0 and the
-  feedforward torque (force -> torque through the transmission). In real time it asks no
-  reply (the next slot's query reads the fresh state); in lockstep it carries the query
-  itself (one frame, one reply per cycle, as moteus clients usually run): its reply is the
-  next sample, so the next ``begin_cycle`` sends nothing unless the runner re-sends;
+  feedforward torque (force -> torque through the transmission), carrying the query itself
+  (one frame, one reply per cycle, as moteus clients run: ``set_position(..., query=True)``):
+  its reply is the next sample, so the next ``begin_cycle`` sends nothing unless the runner
+  re-sends (lockstep) or skipped slots (real time, ``sync_ends_cycle``: the reply comes in
+  the loop's idle time; before 2026-12-26 a real-time slot queried at its wake-up and waited
+  for the reply inside the period, a sample up to a period fresher, and overran 2-4x as often
+  in the guest);
 * ``safe_setpoint`` / ``rearm`` / ``bring_down``: the stop command (mode 0; it also clears a
   latched fault or watchdog timeout, which is moteus' re-arm).
 
@@ -93,6 +96,7 @@ class MoteusDrive:
 
     kind = ActuatorKind.MOTEUS
     paced_by = Pacing.SYNC
+    sync_ends_cycle = True     # the set-point carries the next slot's query
     sample_modulus = SAMPLE_MODULUS
     heartbeat_period_ns = REPLY_PERIOD_NS
 
@@ -113,7 +117,7 @@ class MoteusDrive:
         self._query = frame_of(self._query_cmd)
         self._decode = ReplyDecoder().decode   # the library's parse, precompiled
         # the set-point: position NaN, kp = kd = 0, the feedforward torque (the library's frame)
-        fixed = dict(position=math.nan, velocity=0.0, kp_scale=0.0, kd_scale=0.0, query=lockstep)
+        fixed = dict(position=math.nan, velocity=0.0, kp_scale=0.0, kd_scale=0.0, query=True)
         self._position = PositionCommand(self.ctl.make_position, **fixed)
         self._position_id = frame_of(self.ctl.make_position(feedforward_torque=0.0, **fixed))[0]
         self._stop = frame_of(self.ctl.make_stop())
@@ -213,8 +217,7 @@ class MoteusDrive:
             force_n = clamp(force_n, lim)
         self.commanded = True
         data = pad_fd(self._position.data(self.config.torque_nm(force_n)))
-        if self.lockstep:
-            self._queried = self._k + 1
+        self._queried = self._k + 1
         return ((self._position_id, data),)
 
     def safe_setpoint(self, sample: int) -> Sequence[Frame]:
