@@ -37,7 +37,11 @@ The control math stays in ``controller``: the one per-cycle path is hil.cycle.Co
   used), step with ``t = slot * period_s``, send the set-point (answering that sample),
   record the cycle's timing. With ``sensor_wait_ns`` (and a small phase) a slot whose
   measurement is not there yet waits for it up to that long after the slot's due time, so
-  the command follows the sample at once instead of a phase later.
+  the command follows the sample at once instead of a phase later. A SYNC-paced drive needs
+  no phase lock: its slot opens with the SYNC (or query), or, where the drive's
+  ``sync_ends_cycle`` says so (CiA 402, moteus), that went out at the end of the cycle before,
+  after its set-point; the slot then takes only the answer to it (stamped after it left; by
+  its sample where ``sample_is_slot``), waiting until 0.6 period after the due time at most.
 
 Both runners hand a ``hil.cycle.CycleRecord`` per stepped cycle to ``sink`` if one is given,
 every frame received or sent to ``frames(t_ns, arbitration_id, data, "rx" | "tx")`` if one is
