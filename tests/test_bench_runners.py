@@ -341,6 +341,25 @@ def test_realtime_controller_relocks_when_the_stream_breaks_while_locking(one_be
     assert c.scheduled_ns[0] == 81 * MS + MS // 2 and c.stale == 0
 
 
+def test_realtime_controller_relocks_when_the_stream_jumps_while_locking() -> None:
+    """A plant held up while the controller's process ran at its priority (one CPU, equal
+    SCHED_FIFO priorities) resumes with its sample index 20 on and no silence the controller
+    could see: the lock starts again on the resumed stream (one SENSOR counted IMPLAUSIBLE, the
+    one that showed the jump) instead of rejecting every later sample against the one before
+    the jump and stopping on the bad-frame limit (seen in the guest: `hil soak` failed before
+    its loop started, "more than 10 rejected frames within 100 ms (IMPLAUSIBLE 11)")."""
+    clock = SimulatedClock(0)
+    fake = FakeTransport(clock)
+    seq = TxSeq()
+    for i, k in enumerate([*range(1, 11), *range(31, 200)]):   # 1 ms apart throughout
+        fake.deliver((i + 1) * MS, *encode_sensor(Sensor(0.01, k, seq.take(0x100)))[:2])
+    c = cn.run_realtime(fake, make_controller(SC),
+                        cn.ControllerParams(RunMode.REALTIME, SC.period_s, 20, 5 * MS), clock=clock)
+    assert c.reason == "completed 20 slots" and c.exit_code == 0, c.reason
+    assert c.relocks == 1
+    assert c.node is not None and dict(c.node.rejects) == {"IMPLAUSIBLE": 1}
+
+
 def test_realtime_emulator_watchdog_trips_at_its_deadline() -> None:
     clock = SimulatedClock(0)
     fake = FakeTransport(clock)

@@ -58,3 +58,25 @@ def test_options_of_other_commands_are_not_accepted() -> None:
     with pytest.raises(SystemExit) as e:
         main(["sim", "part-a", "--bus", "socketcan:vcan0"])
     assert e.value.code == 2
+
+
+def test_a_sigterm_while_the_report_is_written_does_not_cut_it_short(tmp_path) -> None:
+    """hil.commands._bench.write_outputs (hil emulate's / hil control's --report and --trace)
+    only notes a SIGTERM that comes while it writes: the runner's SIGTERM can meet an emulator
+    that ended by itself, and the default action would leave half a report."""
+    import numpy as np
+    script = f"""
+import os, signal, argparse, numpy as np
+from hil.commands._bench import write_outputs
+class Run:
+    def save_trace(self, path):
+        os.kill(os.getpid(), signal.SIGTERM)          # the runner's, in the middle of the writes
+        np.save(path, np.arange(10))
+args = argparse.Namespace(report={str(tmp_path / 'r.json')!r}, trace={str(tmp_path / 't.npy')!r})
+write_outputs(args, {{"reason": "stopped by the manager"}}, Run())
+print("alive")
+"""
+    res = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0 and res.stdout.strip() == "alive", (res.returncode, res.stderr)
+    assert json.loads((tmp_path / "r.json").read_text())["reason"] == "stopped by the manager"
+    assert np.load(tmp_path / "t.npy").tolist() == list(range(10))

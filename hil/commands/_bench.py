@@ -171,16 +171,25 @@ def say(line: str) -> None:
 
 
 def write_outputs(args: argparse.Namespace, summary: dict[str, Any], run: Any) -> None:
-    """--report and --trace; a write that fails (disk full) is an error after the summary was printed."""
+    """--report and --trace; a write that fails (disk full) is an error after the summary was
+    printed. SIGTERM / SIGINT are only noted meanwhile: a node that ended by itself (a CiA 402
+    drive the manager stopped) can get its runner's SIGTERM while it writes, which would cut
+    the report short (the study peer's was: an empty file, EOFError in the runner, in CI)."""
     from hil.errors import HilError
+    from hil.signals import StopFlag, stop_on_signals
     try:
-        if getattr(args, "report", None):
-            Path(args.report).write_text(json.dumps(summary, indent=2, default=str) + "\n")
-        if getattr(args, "trace", None):
-            run.save_trace(args.trace)
+        with stop_on_signals(StopFlag()):
+            _write(args, summary, run)
     except OSError as e:
         raise HilError(f"could not write {e.filename or 'an output'}: {e.strerror or e} "
                        "(the summary above is complete)") from None
+
+
+def _write(args: argparse.Namespace, summary: dict[str, Any], run: Any) -> None:
+    if getattr(args, "report", None):
+        Path(args.report).write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    if getattr(args, "trace", None):
+        run.save_trace(args.trace)
 
 
 def err(line: str) -> None:

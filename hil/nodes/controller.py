@@ -64,7 +64,7 @@ import numpy as np
 from controller.protocol import NUMERICAL, Controller
 from hil.clock import MONOTONIC, Clock
 from hil.cycle import ControlLoop, CycleRecord, CycleTiming
-from hil.drives import ActuatorConfig, Drive, Frame, Measurement, Pacing, controller_drive
+from hil.drives import IMPLAUSIBLE, ActuatorConfig, Drive, Frame, Measurement, Pacing, controller_drive
 from hil.drives.bench import BenchDrive
 from hil.errors import ConfigError
 from hil.nodes.common import (
@@ -646,6 +646,14 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
         lock_until: int | None = None
         broken_ns = params.sensor_timeout_ns
 
+        def relock(message: str) -> None:
+            nonlocal lock_until
+            run.relocks += 1
+            node.event("PHASE_RELOCK", message)
+            lock.clear()
+            lock_until = None
+            drive.resync()
+
         def answers_commands() -> bool:
             """Sample 0 and nothing since: a plant that waits for a command (a lockstep plant)
             rather than a stream (a streaming plant's index counts the periods it has run)."""
@@ -679,12 +687,8 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
                 _finish(run, node, io, clock, 0, False)
                 return run
             if lock and not answers_commands() and now > lock[-1][1] + broken_ns:   # a stream broke
-                run.relocks += 1
-                node.event("PHASE_RELOCK", f"no SENSOR for {(now - lock[-1][1]) / 1e6:.1f} ms after "
-                           f"{len(lock)} while locking: the lock starts again")
-                lock.clear()
-                lock_until = None
-                drive.resync()
+                relock(f"no SENSOR for {(now - lock[-1][1]) / 1e6:.1f} ms after {len(lock)} while "
+                       "locking: the lock starts again")
             if beat.due(now, False):
                 send_all(send, node.status_frames(), now + period_ns)
             if keep_fed and now >= next_hold:      # an armed actuator's watchdog stays fed
@@ -699,8 +703,15 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
                 until = min(until, next_hold)
             rx = recv(max(until - now, 0) * 1e-9)
             if rx is not None:
+                implausible = drive.rejects[IMPLAUSIBLE]
                 m = node.on_frame(rx)
-                if m is not None and m.stamp_ns >= fresh_from:
+                if drive.rejects[IMPLAUSIBLE] > implausible:
+                    # a jump with no silence the loop could see (a plant held up while this
+                    # process ran at its priority skips the samples it missed): every later
+                    # sample would be judged against the one before the jump
+                    relock("a SENSOR implausible after the last one while locking (the stream "
+                           "jumped): the lock starts again")
+                elif m is not None and m.stamp_ns >= fresh_from:
                     lock.append((m.sample, m.stamp_ns))
                     if lock_until is None:
                         lock_until = m.stamp_ns + PHASE_LOCK_PERIODS * period_ns

@@ -152,11 +152,14 @@ def main(argv: list[str] | None = None) -> int:
                 doc = run_plant(tap, scenario, args, args.period_ns, stop)
         finally:
             transport.close()
-    doc.update(tap.report())
-    doc.update({"kind": args.kind, "wall_s": time.monotonic() - t0, "rss_bytes": rss_bytes()})
-    if args.sent and tap.sent_sensor_ns is not None:
-        np.save(args.sent, np.asarray(tap.sent_sensor_ns, dtype=np.int64).reshape(-1, 2))
-    Path(args.report).write_text(json.dumps(doc, default=str) + "\n")
+        # still under the signal handlers: the runner's SIGTERM can come while a peer that
+        # ended by itself (a CiA 402 drive the manager stopped) writes these, and must not
+        # kill it half-way (seen in CI: an empty --sent file, EOFError in the runner)
+        doc.update(tap.report())
+        doc.update({"kind": args.kind, "wall_s": time.monotonic() - t0, "rss_bytes": rss_bytes()})
+        if args.sent and tap.sent_sensor_ns is not None:
+            np.save(args.sent, np.asarray(tap.sent_sensor_ns, dtype=np.int64).reshape(-1, 2))
+        Path(args.report).write_text(json.dumps(doc, default=str) + "\n")
     return 0
 
 
