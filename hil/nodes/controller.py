@@ -731,9 +731,10 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
             SkipLimit(params.skip_limit, max(1, round(SKIP_WINDOW_S * 1e9 / period_ns)))
         hold: _Hold | None = None
         last_used = -1                  # bus stamp of the measurement the last step used
-        # a drive whose set-point acts at the next SYNC gets that SYNC at the end of the cycle
-        # (hil.drives, begin_cycle): its answer comes in the idle time, for the next wake-up
+        # a drive whose next cycle opens with frames sent after the set-point (hil.drives,
+        # begin_cycle): its answer comes in the idle time, for the next wake-up
         sync_last = sync_paced and getattr(drive, "sync_ends_cycle", False)
+        by_sample = sync_last and getattr(drive, "sample_is_slot", False)
         sync_tx: int | None = None      # when this slot's SYNC left (sync_last: the last cycle's end)
 
         def answered(since: int | None, sample: int | None) -> bool:
@@ -778,7 +779,7 @@ def run_realtime(transport: FrameTransport, controller: Controller, params: Cont
                 node.fail(Fault.OVERRUN, f"the loop cannot hold its period: {over[0]} of the last "
                           f"{over[1]} slots skipped by overruns (--skip-limit {skips.fraction:g})")
             # the sample this slot's SYNC asks for (a drive whose answer carries it)
-            want = slot % mod if sync_last and getattr(drive, "sample_is_slot", False) else None
+            want = slot % mod if by_sample else None
             if not sync_last or sync_tx is None:      # sync_last: the first slot only
                 send_all(send, drive.begin_cycle(slot), due + period_ns // 4)
                 sync_tx = woke
