@@ -5,9 +5,17 @@ Why not ``mcap.writer.Writer``: it builds a dataclass per message and writes eac
 entry with its own ``struct.pack`` call, so finalising a chunk of a few thousand messages holds
 the GIL for several milliseconds, and the control thread, which needs the GIL to wake up, waits
 that long.  Here a message is one ``struct.pack`` into a bytearray plus two appends to an
-``array('Q')``; finalising a chunk is zstd (releases the GIL), ``zlib.crc32`` (releases it for
-large buffers), ``array.tobytes`` and one file write.  The output is checked by the tests with
-the python ``mcap`` reader, Rerun's Rust reader and ``@mcap/core`` (Foxglove's).
+``array('Q')``; finalising a chunk is zstd and ``zlib.crc32`` straight from the chunk buffer,
+16 KiB at a time with a call between slices (where the recorder waits out the real-time loop's busy
+part), and file writes of the pieces as they are: no copy of a chunk under the GIL, no long stretch
+of computation, and the chunk buffer is allocated once and reused.  Why, measured in the
+User-Mode-Linux guest (1 kHz pair, 10 s, 3 rounds each): there a compute-bound thread delays a
+real-time wake-up by up to ~5 ms, a page fault costs ~22 us (3.8 on the host), and the first
+version (one zstd call and the record copies per 512 KiB chunk, a fresh buffer each) gave 8-15 wake
+stalls over 3 ms per run (max 7.5-14.9 ms) and 0.27-0.57 % overruns; this one with the recorder's
+pauses 0-1 (max 4.1 ms) and 0.02-0.45 %, as with no log at all (0-1, max 5.6 ms; 0.01-0.15 %).
+The output is checked by the tests with the python ``mcap`` reader, Rerun's Rust reader and
+``@mcap/core`` (Foxglove's).
 
 Layout written: magic, Header, then at top level Schema / Channel / Attachment / Metadata
 records as they are added, and Chunk records (each followed by its MessageIndex records);
@@ -17,10 +25,11 @@ metadata indexes, summary offsets), the Footer and the closing magic.  Everythin
 
 from __future__ import annotations
 
+import os
 import struct
 import zlib
 from array import array
-from typing import IO
+from typing import IO, Callable
 
 MAGIC = b"\x89MCAP0\r\n"
 OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX, OP_CHUNK_INDEX = range(1, 9)
@@ -28,6 +37,10 @@ OP_ATTACHMENT, OP_ATTACHMENT_INDEX, OP_STATISTICS, OP_METADATA, OP_METADATA_INDE
     range(9, 16)
 
 _MSG = struct.Struct("<BQHIQQ")     # opcode, record length, channel, sequence, log_time, publish_time
+_CHUNK_HEAD = struct.Struct("<BQQQQI")   # opcode, record length, start, end, uncompressed size, crc
+_INDEX_HEAD = struct.Struct("<BQHI")     # opcode, record length, channel, entries' byte length
+_INITIAL_CHUNK_BUFFER = 64 * 1024
+_SLICE = 16 * 1024     # bytes compressed between two system calls (~0.1 ms; the ratio ~0.6 % worse)
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 
 
@@ -48,7 +61,11 @@ def _record(op: int, body: bytes) -> bytes:
 class McapWriter:
     """Append-only MCAP writer; not thread-safe (one writer thread owns it)."""
 
-    def __init__(self, stream: IO[bytes], *, library: str, profile: str = "", compression_level: int = 3) -> None:
+    def __init__(self, stream: IO[bytes], *, library: str, profile: str = "", compression_level: int = 3,
+                 chunk_capacity: int = _INITIAL_CHUNK_BUFFER) -> None:
+        """``chunk_capacity``: bytes of the chunk buffer, allocated and touched here (a writer that cuts
+        its chunks at N bytes gives N plus its largest message: doubling the buffer mid-run, fresh
+        pages under the GIL, stalled a 1 kHz loop in the guest once a run, for 18-37 ms)."""
         import zstandard
 
         self._f = stream
@@ -65,16 +82,17 @@ class McapWriter:
         self._n_metadata = 0
         self._t_min: int | None = None
         self._t_max = 0
-        self._buf = bytearray()
+        self._buf = bytearray(chunk_capacity)   # the open chunk: _buf[:_len]; zeroed (touched) now, reused
+        self._len = 0
         self._index: dict[int, array] = {}
         self._c_min: int | None = None
         self._c_max = 0
         self._finished = False
         self._write(MAGIC + _record(OP_HEADER, _s(profile) + _s(library)))
 
-    def _write(self, data: bytes) -> None:
+    def _write(self, data: bytes | array) -> None:
         self._f.write(data)
-        self._pos += len(data)
+        self._pos += len(data) * (data.itemsize if isinstance(data, array) else 1)
 
     # ------------------------------------------------------------------ definitions
 
@@ -115,9 +133,13 @@ class McapWriter:
     def add_message(self, channel_id: int, log_time: int, data: bytes, sequence: int = 0) -> None:
         """Append to the open chunk (publish_time = log_time)."""
         buf = self._buf
-        head = _MSG.pack(OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, log_time)
-        off = len(buf)
-        buf += head + data
+        off = self._len
+        end = off + _MSG.size + len(data)
+        if end > len(buf):
+            buf.extend(bytes(max(end - len(buf), len(buf))))   # double (a message beyond the capacity)
+        _MSG.pack_into(buf, off, OP_MESSAGE, 22 + len(data), channel_id, sequence, log_time, log_time)
+        buf[off + _MSG.size:end] = data
+        self._len = end
         idx = self._index.get(channel_id)
         if idx is None:
             idx = self._index[channel_id] = array("Q")
@@ -131,40 +153,63 @@ class McapWriter:
 
     @property
     def chunk_bytes(self) -> int:
-        return len(self._buf)
+        return self._len
 
-    def flush_chunk(self) -> None:
-        """Write the open chunk (zstd) and its message indexes, then flush the stream."""
-        if not self._buf:
+    def _compress(self, between: Callable[[], None]) -> tuple[list[bytes], int]:
+        """The open chunk as one zstd frame (in parts) and its CRC-32, a slice at a time with
+        ``between()`` (a system call at least) after each: a long stretch of computation here delays
+        a real-time thread's wake-up where the kernel does not preempt user code at once (the
+        User-Mode-Linux guest: up to ~5 ms behind a compute-bound process, ~0.1 ms behind one that
+        makes system calls)."""
+        import zstandard
+
+        view = memoryview(self._buf)[:self._len]
+        try:
+            z = self._zstd.compressobj(size=self._len)
+            parts, crc = [], 0
+            for i in range(0, self._len, _SLICE):
+                piece = view[i:i + _SLICE]
+                parts.append(z.compress(piece))
+                parts.append(z.flush(zstandard.COMPRESSOBJ_FLUSH_BLOCK))   # else a 128 KiB block at once
+                crc = zlib.crc32(piece, crc)
+                between()
+            parts.append(z.flush())
+        finally:
+            view.release()      # the buffer may grow again only once no view of it is left
+        return [p for p in parts if p], crc
+
+    def flush_chunk(self, between: Callable[[], None] = os.sched_yield) -> None:
+        """Write the open chunk (zstd) and its message indexes, then flush the stream; ``between``
+        is called between two slices of the compression (a system call at least)."""
+        if not self._len:
             self._f.flush()
             return
-        raw = bytes(self._buf)
-        comp = self._zstd.compress(raw)
+        comp, crc = self._compress(between)
         t0, t1 = self._c_min or 0, self._c_max
-        chunk = _record(OP_CHUNK, _U64.pack(t0) + _U64.pack(t1) + _U64.pack(len(raw)) + _U32.pack(zlib.crc32(raw))
-                        + _s("zstd") + _U64.pack(len(comp)) + comp)
+        size = sum(map(len, comp))
+        tail = _s("zstd") + _U64.pack(size)
+        head = _CHUNK_HEAD.pack(OP_CHUNK, 28 + len(tail) + size, t0, t1, self._len, crc) + tail
         start = self._pos
+        self._write(head)
+        for part in comp:
+            self._write(part)
+        chunk_len = self._pos - start
         idx_offsets = b""
-        idx_records = []
-        pos = start + len(chunk)
         for cid in sorted(self._index):
             entries = self._index[cid]
-            n = len(entries) // 2
-            rec = _record(OP_MESSAGE_INDEX, _U16.pack(cid) + _U32.pack(8 * len(entries)) + entries.tobytes())
-            idx_offsets += _U16.pack(cid) + _U64.pack(pos)
-            idx_records.append(rec)
-            pos += len(rec)
-            self._n_messages += n
-        index_len = pos - start - len(chunk)
-        self._write(chunk + b"".join(idx_records))
+            idx_offsets += _U16.pack(cid) + _U64.pack(self._pos)
+            self._write(_INDEX_HEAD.pack(OP_MESSAGE_INDEX, 6 + 8 * len(entries), cid, 8 * len(entries)))
+            self._write(entries)    # (log_time, offset) pairs as u64, little endian like the host
+            self._n_messages += len(entries) // 2
+        index_len = self._pos - start - chunk_len
         self._chunk_indexes.append(_record(
-            OP_CHUNK_INDEX, _U64.pack(t0) + _U64.pack(t1) + _U64.pack(start) + _U64.pack(len(chunk))
+            OP_CHUNK_INDEX, _U64.pack(t0) + _U64.pack(t1) + _U64.pack(start) + _U64.pack(chunk_len)
             + _U32.pack(len(idx_offsets)) + idx_offsets + _U64.pack(index_len) + _s("zstd")
-            + _U64.pack(len(comp)) + _U64.pack(len(raw))))
+            + _U64.pack(size) + _U64.pack(self._len)))
         if self._t_min is None or t0 < self._t_min:
             self._t_min = t0
         self._t_max = max(self._t_max, t1)
-        self._buf = bytearray()
+        self._len = 0
         self._index = {}
         self._c_min, self._c_max = None, 0
         self._f.flush()

@@ -72,6 +72,9 @@ _POLL_S = 0.004               # writer-thread sleep when the queue is empty
 _BATCH = 16                   # items per writer-thread burst (the GIL is released between bursts)
 _WAKE_ITEMS = 32              # real time: a parked writer is woken when this many items wait
 _GUARD_NS = 200_000           # real time: the writer stops this long before the loop's next slot
+_CHUNK_SLACK = 64 * 1024      # chunk buffer beyond chunk_bytes: the message that crosses it
+_BEHIND_SLEEP_S = 0.0005      # real time, the loop far behind: the writer's pause between bursts
+_OPEN, _SHUT, _BEHIND = range(3)   # the real-time loop's window for the writer (Recorder._window)
 
 
 class _Event(NamedTuple):
@@ -198,6 +201,7 @@ class Recorder:
             raise LogError(f"cannot create log file {self.path}: {e.strerror or e}") from None
         try:
             self._mcap = McapWriter(self._stream, compression_level=compression_level,
+                                    chunk_capacity=int(chunk_bytes) + _CHUNK_SLACK,
                                     library=f"hil/{HIL_VERSION} logs.mcapwriter")
             fds = schema.descriptor_set_bytes(n_theta_f, n_theta_g)
             chan_meta = {"hil.schema_version": str(schema.SCHEMA_VERSION)}
@@ -271,6 +275,7 @@ class Recorder:
         self._guard_ns = min(_GUARD_NS, self._period_ns // 4)
         self._idle_until: int | None = None   # monotonic ns; None: not paced (a simulation)
         self._parked = False
+        self._mid_chunk = False   # the writer waits out the loop's busy part between two slices of a chunk
         self._go = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"hil-recorder:{self.path.name}", daemon=True)
         self._thread.start()
@@ -281,7 +286,8 @@ class Recorder:
     def cycle(self, record: CycleRecord) -> None:
         """Queue one CycleRecord; never blocks with on_full='drop' (a full queue counts a drop).
         A real-time cycle (a scheduled time) opens the writer's window until shortly before the
-        next slot, and wakes a parked writer when items have gathered."""
+        next slot, and wakes a parked writer when items have gathered (at once when it waits in the
+        middle of a chunk's compression)."""
         if len(self._q) < self._qmax:
             self._q.append(record)
         elif self._block and not self._closed:
@@ -292,7 +298,7 @@ class Recorder:
         due = record[1][0]
         if due:
             self._idle_until = due + self._period_ns - self._guard_ns
-            if self._parked and len(self._q) >= _WAKE_ITEMS:
+            if self._parked and (self._mid_chunk or len(self._q) >= _WAKE_ITEMS):
                 self._parked = False
                 self._go.set()
 
@@ -328,11 +334,38 @@ class Recorder:
     def _may_write(self) -> bool:
         """The writer may hold the GIL now: closing, not paced, in the real-time loop's idle
         time, or no cycle recorded for two periods (a loop holding, or far behind)."""
+        return self._window() != _SHUT
+
+    def _window(self) -> int:
+        """_OPEN: not paced, closing, or in the real-time loop's idle time; _SHUT: the loop's busy
+        part (from shortly before its next slot); _BEHIND: no cycle recorded for two periods."""
         until = self._idle_until
         if until is None or self._stopping:
-            return True
+            return _OPEN
         late = time.monotonic_ns() - until
-        return late < 0 or late > 2 * self._period_ns
+        return _OPEN if late < 0 else _BEHIND if late > 2 * self._period_ns else _SHUT
+
+    def _pause(self, park: bool) -> None:
+        """Between two bursts of writing (park False: a shut window parks the writer at the top of
+        its loop) or two slices of a chunk's compression (park True: wait here for the loop's next
+        cycle).  In the window: sched_yield, not sleep(0), which sleeps the timer slack (~50-90 us; a
+        timer interrupt in the guest).  The loop far behind may be waiting for the GIL: a yield hands
+        the GIL back to this thread before the woken loop thread runs (in the guest that starved a
+        1 kHz loop for 21-50 ms, burst after burst, until the queue was empty); a sleep lets it take
+        the GIL.  A thread that wakes in the loop's busy part takes the GIL from the loop after the
+        switch interval, so the writer waits for cycle() to wake it."""
+        w = self._window()
+        if w == _OPEN:
+            os.sched_yield()
+        elif w == _BEHIND:
+            time.sleep(_BEHIND_SLEEP_S)
+        elif park:
+            self._mid_chunk = True
+            try:
+                while self._window() == _SHUT:
+                    self._park()
+            finally:
+                self._mid_chunk = False
 
     def _park(self) -> None:
         """Wait to be woken by cycle() (paced), or _POLL_S."""
@@ -430,9 +463,7 @@ class Recorder:
                     self._failed(e)
                     failed = True
                 chunk_t0 = None
-            # let a waiting control thread have the GIL between bursts: sched_yield, not
-            # sleep(0), which sleeps the timer slack (~50-90 us; a timer interrupt in the guest)
-            os.sched_yield()
+            self._pause(park=False)
 
     def _failed(self, e: BaseException) -> None:
         """The writer thread could not write (disk full, ...): say so at once; the caller's loop goes
@@ -460,7 +491,8 @@ class Recorder:
         return m.SerializeToString()
 
     def _cut_chunk(self) -> None:
-        self._mcap.flush_chunk()    # compress the chunk, write it and its message index, flush the file
+        # compress the chunk (in slices, in the loop's idle time), write it and its message index, flush
+        self._mcap.flush_chunk(lambda: self._pause(park=True))
         self._chunks += 1
 
     # ---------------------------------------------------------------- closing

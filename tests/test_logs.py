@@ -556,6 +556,101 @@ def test_writer_failure_never_reaches_the_control_thread(tmp_path, monkeypatch, 
     assert read_run_info(p).end["writer_error"]
 
 
+def test_the_mcap_writer_reuses_its_chunk_buffer_and_the_python_reader_reads_every_message(tmp_path):
+    """The chunk buffer is allocated once (a chunk touches no new memory) and grows only for a
+    message beyond it; chunks compressed a slice at a time (a callback between slices) are valid
+    zstd frames whose CRC and indexes the ``mcap`` library checks; every message comes back as sent."""
+    import zstandard
+    from mcap.reader import make_reader
+
+    from logs.mcapwriter import _SLICE, McapWriter
+
+    rng = np.random.default_rng(3)
+    calls = []
+    p = tmp_path / "w.mcap"
+    sent = []
+    with open(p, "wb") as f:
+        w = McapWriter(f, library="test", chunk_capacity=4 * _SLICE)
+        sid = w.register_schema("raw", "", b"")
+        ch = [w.register_channel(f"/t{k}", "application/octet-stream", sid) for k in range(2)]
+        buf = w._buf
+        t = 0
+        for chunk in range(6):
+            while w.chunk_bytes < 3 * _SLICE + 100:           # several slices, under the capacity
+                t += 1
+                data = rng.integers(0, 16, int(rng.integers(1, 400)), dtype=np.uint8).tobytes()
+                w.add_message(ch[t % 2], t, data, t)
+                sent.append((ch[t % 2], t, data))
+            w.flush_chunk(lambda: calls.append(1))
+            assert w._buf is buf, "a new chunk buffer was allocated"
+        big = bytes(range(256)) * (5 * _SLICE // 256)            # beyond the capacity: the buffer grows
+        t += 1
+        w.add_message(ch[0], t, big, t)
+        sent.append((ch[0], t, big))
+        assert len(w._buf) >= 5 * _SLICE + 31
+        w.finish()
+    assert len(calls) >= 6 * 3                                     # each chunk: one call per slice
+    with open(p, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        got = [(c.id, m.log_time, m.data) for _, c, m in reader.iter_messages(log_time_order=False)]
+        summary = reader.get_summary()
+    assert got == sent
+    assert len(summary.chunk_indexes) == 7 and summary.statistics.message_count == len(sent)
+    with open(p, "rb") as f:                                      # each chunk is one zstd frame with its size
+        data = f.read()
+    for ci in summary.chunk_indexes:
+        comp = data[ci.chunk_start_offset + ci.chunk_length - ci.compressed_size:
+                    ci.chunk_start_offset + ci.chunk_length]
+        assert zstandard.frame_content_size(comp) == ci.uncompressed_size
+
+
+def test_the_writer_waits_out_the_loops_busy_part_between_slices_of_a_chunk(tmp_path, records):
+    """Between two slices of a chunk's compression the writer, in the real-time loop's busy part,
+    waits until the loop records its next cycle (a thread that wakes then takes the GIL from the
+    loop); in the idle window or with the loop far behind it goes on. A 10 s period keeps the
+    clock reads far from the edges."""
+    import threading
+
+    from controller.model_file import load_model, model_to_dict
+    from hil.cycle import CycleTiming
+    from logs.recorder import Recorder
+
+    period = 10_000_000_000
+    rec = Recorder(tmp_path / "rt.mcap", config_doc={"name": "t"}, model_doc=model_to_dict(load_model(None)),
+                   controller_kind="afwnc", n_theta_f=N_F, n_theta_g=N_G, period_s=period / 1e9)
+    r = records[0]
+
+    def at(scheduled_ns: int) -> CycleRecord:
+        return r._replace(timing=CycleTiming(scheduled_ns, scheduled_ns, scheduled_ns, scheduled_ns, 0, False))
+
+    def pause_in_thread() -> threading.Thread:
+        th = threading.Thread(target=rec._pause, kwargs={"park": True})
+        th.start()
+        return th
+
+    try:
+        now = time.monotonic_ns()
+        rec.cycle(at(now))                           # in the window: no wait
+        th = pause_in_thread()
+        th.join(30)
+        assert not th.is_alive()
+        rec.cycle(at(now - 5 * period))              # far behind: no wait either
+        th = pause_in_thread()
+        th.join(30)
+        assert not th.is_alive()
+        rec.cycle(at(now - period + 100_000))        # the next slot is 100 us away: the busy part
+        th = pause_in_thread()
+        deadline = time.monotonic() + 30
+        while not (rec._mid_chunk and rec._parked) and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert rec._mid_chunk and rec._parked and th.is_alive(), "the writer went on in the busy part"
+        rec.cycle(at(time.monotonic_ns()))           # the loop's next cycle wakes it
+        th.join(30)
+        assert not th.is_alive() and not rec._mid_chunk
+    finally:
+        rec.close()
+
+
 def test_writer_keeps_out_of_the_real_time_loops_busy_part(tmp_path, records):
     """In real time the writer thread works from a recorded cycle until shortly before the next
     slot, not while the loop runs its cycle (it would hold the GIL the loop needs on its wake);
