@@ -92,7 +92,7 @@ class McapWriter:
 
     def _write(self, data: bytes | array) -> None:
         self._f.write(data)
-        self._pos += len(data) * (data.itemsize if isinstance(data, array) else 1)
+        self._pos += memoryview(data).nbytes
 
     # ------------------------------------------------------------------ definitions
 
