@@ -224,6 +224,29 @@ def test_delay_in_real_time_holds_each_frame_for_its_delay() -> None:
     assert got is not None and got.rx_ns >= 12 * MS and got.stamp_ns == 12 * MS
 
 
+def test_real_time_faults_position_a_received_frame_at_its_arrival_not_when_the_node_reads_it() -> None:
+    """A node stalled past a drop's start reads the frames queued in its socket late: those that
+    arrived before the start pass (positioned by their bus stamp), those after it are dropped."""
+    clock = SimulatedClock(0)
+    commands = [(COMMAND_ID, encode_command(Command(0.0, Mode.RUN, k, k & 0xF)).data) for k in range(10)]
+
+    class Stamped(Scripted):          # command k arrived at 1 + k ms; the node reads them all at 20 ms
+        def poll(self, rx_ns: int) -> RxFrame | None:
+            if not self.inbox:
+                return None
+            k = 10 - len(self.inbox)
+            i, d = self.inbox.pop(0)
+            return RxFrame(i, d, rx_ns, (1 + k) * MS)
+
+    t = FaultyTransport(Stamped(clock, commands), [fault(kind="drop", target="COMMAND", start_s=0.0055,
+                                                         duration_s=1.0)],
+                        lockstep=False, period_ns=MS, seed=0, clock=clock)
+    clock.advance(20 * MS)
+    got = drain(t)
+    assert [decode(f.arbitration_id, f.data).cycle for f in got] == [0, 1, 2, 3, 4, 5]
+    assert [f.stamp_ns for f in got] == [(1 + k) * MS for k in range(6)]
+
+
 def test_random_drops_are_reproducible_and_independent_of_other_traffic() -> None:
     status = (PLANT_STATUS_ID, encode_status(Heartbeat(Node.PLANT, NodeState.RUNNING, Fault.NONE, 0, 0)).data)
     f = fault(kind="drop", target="SENSOR", start_sample=0, probability=0.3)

@@ -270,8 +270,12 @@ class FaultyTransport:
         return None
 
     def _ingest(self, rx: RxFrame, now: int) -> None:
-        for i, d, due in self._apply("rx", rx.arbitration_id, rx.data, now):
-            self._queue_rx(i, d, max(due, rx.stamp_ns) if due > now else rx.stamp_ns)
+        # real time: a received frame is positioned (and delayed) from its arrival on the bus, not
+        # from when the node got to it: after a stall of the node the frames queued in its socket
+        # keep their times (else a drop from t would take frames that arrived before t)
+        at = now if self.lockstep or rx.stamp_ns <= 0 else min(rx.stamp_ns, now)
+        for i, d, due in self._apply("rx", rx.arbitration_id, rx.data, at):
+            self._queue_rx(i, d, max(due, rx.stamp_ns))   # its (delayed) arrival time
 
     def poll(self, rx_ns: int) -> RxFrame | None:
         self._flush_tx(rx_ns)
