@@ -5,13 +5,15 @@ vcan tests (marker ``vcan``) need SocketCAN's vcan0:
 * on a host whose kernel has vcan0, and inside the project's User-Mode-Linux guest
   (HIL_GUEST=uml), they run here as usual;
 * on a host without vcan0 (this kernel has no CONFIG_CAN), every selected vcan test is
-  replaced by a stand-in with the same node id. The first stand-in that runs boots the guest
-  once (hil/guest/vcan-guest) and runs all selected vcan tests there in one pytest session
-  (``python -m pytest -p no:cacheprovider NODEIDS``); each stand-in then reports its own
-  test's outcome from that session: pass, fail (with the guest's traceback and output) or
-  skip. So ``pytest -q`` here runs every vcan test, each reported under its own name, for the
-  price of one guest boot. The guest is pinned to one host CPU and runs at nice -20 there
-  (see hil.guest.priority_prefix), so a CPU hog on every core cannot starve its real-time loops.
+  replaced by a stand-in with the same node id. Once collection is done the guest boots
+  (hil/guest/vcan-guest) and runs all selected vcan tests there in one pytest session
+  (``python -m pytest -p no:cacheprovider NODEIDS``) in the background, while the host tests
+  run; the stand-ins run last and each reports its own test's outcome from that session: pass,
+  fail (with the guest's traceback and output) or skip. So ``pytest -q`` here runs every vcan
+  test, each reported under its own name, for the price of one guest boot, beside the host
+  tests (an xdist worker boots it at its first stand-in instead). The guest is pinned to one
+  host CPU and runs at nice -20 there (see hil.guest.priority_prefix), so a CPU hog on every
+  core, the host tests included, cannot starve its real-time loops.
 * when the guest cannot run (it could not boot, or timed out), the vcan tests are skipped
   with the reason — or fail when HIL_REQUIRE_VCAN=1 (set by .ci/run): missing vcan is then
   a failure, not a skip. HIL_VCAN_GUEST=0 turns the guest off (vcan tests skip or fail).
@@ -30,6 +32,7 @@ import os
 import signal
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -51,6 +54,7 @@ pytest.register_assert_rewrite("pair_checks")   # its checks explain a failure a
 
 ROOT = Path(__file__).resolve().parent.parent
 RESULTS_ENV = "HIL_VCAN_RESULTS"     # the guest session writes its reports here (JSON lines)
+_TICK = " tests done in the guest after "   # the guest session's progress lines
 GUEST_TIMEOUT_S = 1800   # the whole guest session (every vcan test, one after the other); a hang ends here
 
 
@@ -80,7 +84,31 @@ class GuestRun:
         self.seconds = 0.0
         self.priority = ""
 
-    def run(self, nodeids: list[str], say: Callable[[str], None] = lambda line: None) -> None:
+    def start(self, nodeids: list[str]) -> None:
+        """Run nodeids in one guest session in the background; wait() collects the outcome."""
+        self.done = True
+        self._lines: list[str] = []
+        # the environment as it is now: the host tests that run meanwhile may change os.environ
+        self._thread = threading.Thread(target=self.run, args=(nodeids, self._lines.append, dict(os.environ)),
+                                        name="vcan-guest", daemon=True)
+        self._thread.start()
+
+    def wait(self, say: Callable[[str], None]) -> None:
+        """Until the background session ends; its progress lines go to say() meanwhile."""
+        thread = getattr(self, "_thread", None)
+        while True:
+            alive = thread is not None and thread.is_alive()
+            lines = getattr(self, "_lines", [])
+            backlog, lines[:] = lines[:], []
+            for i, line in enumerate(backlog):     # of a backlog's progress lines, the newest
+                if not (_TICK in line and any(_TICK in later for later in backlog[i + 1:])):
+                    say(line)
+            if not alive:
+                return
+            thread.join(1.0)
+
+    def run(self, nodeids: list[str], say: Callable[[str], None] = lambda line: None,
+            environ: dict[str, str] | None = None) -> None:
         """Run nodeids in one guest session; say(line) gets its progress (start, tests done)."""
         self.done = True
         from hil.guest import priority_prefix, script_path
@@ -93,7 +121,7 @@ class GuestRun:
             # The guest's /tmp is its own: mount this directory read-write in it (--rw).
             results = Path(tmp) / "results.jsonl"
             log = Path(tmp) / "guest.log"
-            env = dict(os.environ, **{RESULTS_ENV: str(results)})
+            env = dict(os.environ if environ is None else environ, **{RESULTS_ENV: str(results)})
             env.setdefault("HIL_UML_TIMEOUT", str(GUEST_TIMEOUT_S))
             prio = priority_prefix()
             self.priority = " ".join(prio) or "normal priority"
@@ -102,8 +130,7 @@ class GuestRun:
                     *nodeids]
             t0 = time.perf_counter()
             import subprocess
-            import threading
-            cache = Path(os.environ.get("HIL_CACHE") or Path.home() / ".cache" / "hil") / "uml" / "ready"
+            cache = Path(env.get("HIL_CACHE") or Path.home() / ".cache" / "hil") / "uml" / "ready"
             say(f"vcan: booting the User-Mode-Linux guest for {len(nodeids)} vcan tests ({self.priority})"
                 + ("" if cache.exists() else "; first run: downloading about 38 MB (user-mode-linux, libc6) "
                    "from the Debian mirror of this machine's apt sources"))
@@ -115,7 +142,7 @@ class GuestRun:
                     if results.exists():
                         done = len({ln.split('"nodeid": ', 1)[1].split(", ", 1)[0]
                                     for ln in results.read_text().splitlines() if '"nodeid": ' in ln})
-                    say(f"vcan: {done} of {len(nodeids)} tests done in the guest after "
+                    say(f"vcan: {done} of {len(nodeids)}{_TICK}"
                         f"{time.perf_counter() - t0:.0f} s")
             tick = threading.Thread(target=ticker, daemon=True)
             tick.start()
@@ -169,9 +196,10 @@ class VcanGuestItem(pytest.Item):
                 self.keywords[mark.name] = mark
 
     def runtest(self) -> None:
-        if not _GUEST.done:
+        if not _GUEST.done:        # an xdist worker: its first stand-in boots the guest
             ids = [it.nodeid for it in self.session.items if isinstance(it, VcanGuestItem)]
             _GUEST.run(ids, say=self._say)
+        _GUEST.wait(self._say)
         if _GUEST.error is not None and self.nodeid not in _GUEST.results:
             self._missing(_GUEST.error)
         res = _GUEST.results.get(self.nodeid)
@@ -220,6 +248,24 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             # booting the guest costs its session (100 s idle here): slow on this host, so
             # `make test-fast` (-m "not slow") leaves the guest out; with vcan0 they run there
             items[i].add_marker(pytest.mark.slow)
+    # the stand-ins last, while the guest session runs the host tests do (pytest_collection_finish);
+    # after them the tests that boot a guest of their own (two at once would time each other)
+    items.sort(key=lambda it: 2 if "guest_to_itself" in getattr(it, "fixturenames", ())
+               else isinstance(it, VcanGuestItem))
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Boot the guest for the selected vcan tests now, in the background (not in an xdist worker,
+    which does not know the other workers' share: its first stand-in boots one for its own)."""
+    if session.config.option.collectonly or hasattr(session.config, "workerinput"):
+        return
+    ids = [it.nodeid for it in session.items if isinstance(it, VcanGuestItem)]
+    if ids and not _GUEST.done:
+        _GUEST.start(ids)
+        tr = session.config.pluginmanager.getplugin("terminalreporter")
+        if tr is not None and session.config.option.verbose >= -1:
+            tr.write_line(f"vcan: {len(ids)} vcan tests run in a User-Mode-Linux guest in the background; "
+                          "their results come last")
 
 
 def pytest_terminal_summary(terminalreporter: Any) -> None:
@@ -262,6 +308,12 @@ def _work_in_a_tmp_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Pat
         yield cwd
     finally:
         os.chdir(old)
+
+
+@pytest.fixture
+def guest_to_itself() -> None:
+    """For a test that boots a guest of its own: wait until the vcan tests' guest session ended."""
+    _GUEST.wait(lambda line: None)
 
 
 @pytest.fixture
