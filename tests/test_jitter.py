@@ -326,7 +326,8 @@ def test_a_soak_on_a_protocol_without_sample_numbers_claims_no_frame_count(tmp_p
     doc = json.loads((tmp_path / "soak.json").read_text())
     assert rc == 0 and doc["loop"]["cycles"] > 0
     assert not doc["loop"].get("frames")
-    assert [r["key"] for r in doc["budget"]["rows"]] == ["incomplete"]
+    assert [r["key"] for r in doc["budget"]["rows"]] == ["log_dropped", "incomplete"]
+    assert doc["budget"]["rows"][0]["measured"] == 0.0 and doc["log_summary"].startswith("log: ")
     assert any("not counted" in n for n in doc["loop"]["notes"])
 
 
@@ -345,6 +346,29 @@ def test_soak_detects_frames_dropped_on_purpose(tmp_path: Path) -> None:
     assert sensor["lost"] >= 1 and command["lost"] >= 1
     assert rc == 1 and doc["budget"]["ok"] is False
     assert len(doc["series"]) >= 2 and (tmp_path / "soak.csv").exists()
+
+
+def test_a_soak_fails_when_its_log_dropped_cycles(tmp_path: Path) -> None:
+    """The soak's log check reads the log's own end record: a writer that fell behind (here a
+    queue of 4 items fed 400 at once) fails it, naming the counts; an unfinalised log fails too."""
+    from controller.model_file import load_model, model_to_dict
+    from hil.studies.jitter import Budget
+    from hil.studies.soak import log_dropped
+    from logs.recorder import Recorder
+    from logs.testing import synthetic_records
+
+    path = tmp_path / "soak.mcap"
+    rec = Recorder(path, config_doc={"name": "t"}, model_doc=model_to_dict(load_model(None)),
+                   controller_kind="afwnc", n_theta_f=5, n_theta_g=5, queue_size=4)
+    for r in synthetic_records(400, seed=1):
+        rec.cycle(r)
+    st = rec.close()
+    assert st.dropped_cycles > 0
+    n, line = log_dropped(path)
+    assert n == st.dropped_cycles and f"dropped {st.dropped_cycles} cycles" in line
+    assert Budget((("log_dropped", 0.0),)).check({"log_dropped": n})[0]["ok"] is False
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])     # cut: not finalised
+    assert log_dropped(path)[0] is None
 
 
 def test_a_dropped_command_stays_lost_when_the_controller_repeats_it() -> None:

@@ -13,8 +13,8 @@ Output (--out DIR, default runs/soak-YYYYmmdd-HHMMSS/): soak.json, soak.csv (the
 series), soak.png (memory, log size and worst lateness over time), soak.mcap (hil review).
 
 Exit status: 1 when any frame was lost (either direction), the loop ended early (no SENSOR
-for --timeout-ms) or a --budget limit was exceeded (lost=0 and incomplete=0 are always in
-force; frames are counted by the bench protocol's sample numbers, so on another --actuator
+for --timeout-ms), the MCAP log dropped anything (its writer fell behind) or a --budget limit
+was exceeded (lost=0, incomplete=0 and log_dropped=0 are always in force; frames are counted by the bench protocol's sample numbers, so on another --actuator
 the lost-frame check does not apply and the table says so); 0 otherwise; 2 on a
 configuration error, before anything runs.
 --drop-sensor N / --drop-command N drop one frame on purpose, N samples into the loop, to
@@ -141,6 +141,9 @@ def run(args: argparse.Namespace) -> int:
     lost = loop.lost()      # None: the actuator's protocol has no sample numbers to count by
     measures = jt.budget_measures(loop)
     always = (("lost", 0.0),) if lost is not None else ()
+    if log_path is not None:     # the log keeps every cycle and frame, or the soak fails
+        measures["log_dropped"], doc["log_summary"] = sk.log_dropped(log_path)
+        always += (("log_dropped", 0.0),)
     rows = (budget.check(measures) if budget is not None else []) + \
         jt.Budget(always + (("incomplete", 0.0),)).check(measures)
     doc["budget"] = {"rows": rows, "ok": all(r["ok"] for r in rows)}
@@ -188,6 +191,8 @@ def final_table(doc: dict[str, Any]) -> list[str]:
     lines.append(f"\n  RSS controller {m['controller_rss_mb_first']:.1f} -> peak "
                  f"{m['controller_rss_mb_peak']:.1f} MB, plant {m['plant_rss_mb_first']:.1f} -> "
                  f"peak {m['plant_rss_mb_peak']:.1f} MB; log {m['log_mb']:.1f} MB")
+    if doc.get("log_summary"):
+        lines.append(f"  {doc['log_summary']}")
     for n in lp.get("notes", []):
         lines.append(f"  note: {n}")
     lines.append("  (expected: numbers on the bus, i.e. less those the sender never sent: slots it "

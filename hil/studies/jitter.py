@@ -110,7 +110,8 @@ class JitterParams:
 BUDGET_KEYS = {"p99_us": "wake lateness p99 [µs]", "max_us": "wake lateness max [µs]",
                "incomplete": "runs ended early (sensor timeout)",
                "overruns": "overruns", "latency_p99_us": "sensor-to-command p99 [µs]",
-               "lost": "lost frames (both directions)"}
+               "lost": "lost frames (both directions)",
+               "log_dropped": "cycles, frames and events the MCAP log dropped (its writer behind)"}
 
 
 @dataclass(frozen=True, slots=True)

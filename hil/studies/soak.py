@@ -159,3 +159,21 @@ def plot_series(path: Path, series: list[dict[str, float]], title: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def log_dropped(path: Path) -> tuple[float | None, str]:
+    """(items the log dropped, one line on the log) from a soak log's end record; None (which
+    fails the check) when the log was not finalised."""
+    from logs.reader import read_run_info
+
+    try:
+        end = read_run_info(path).end
+    except Exception as e:  # noqa: BLE001 - unreadable: said, and the check fails
+        return None, f"log {path}: unreadable ({e})"
+    if end is None:
+        return None, f"log {path}: not finalised"
+    n = sum(int(end.get(k) or 0) for k in ("dropped_cycles", "dropped_frames", "dropped_events"))
+    return float(n), (f"log: {end.get('cycles')} cycles, {end.get('frames')} frames written; dropped "
+                      f"{end.get('dropped_cycles')} cycles, {end.get('dropped_frames')} frames, "
+                      f"{end.get('dropped_events')} events (writer queue high water "
+                      f"{end.get('queue_high_water') or '-'})")
