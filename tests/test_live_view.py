@@ -118,9 +118,10 @@ def _read_until(log: Path, text: str, proc: subprocess.Popen[bytes], timeout_s: 
 @pytest.mark.slow
 @netns
 def test_live_view_of_hil_control_in_headless_chromium(tmp_path: Path, chromium: str) -> None:
-    """In a private namespace: the emulator and `hil control --rerun serve` in lockstep (a 200 s
-    scenario: it outlasts the picture on a loaded machine), Chromium on the printed URL; once the
-    picture shows the plots the controller is stopped with SIGINT, as a user would."""
+    """In a private namespace: the emulator and `hil control --rerun serve` in lockstep (a 2000 s
+    scenario: it outlasts the picture on a loaded machine; 200 s ended first once, with the vcan
+    guest session beside it), Chromium on the printed URL; once the picture shows the plots the
+    controller is stopped with SIGINT, as a user would."""
     body = tmp_path / "body.py"
     out = tmp_path / "out.json"
     body.write_text(textwrap.dedent(f"""
@@ -142,7 +143,7 @@ def test_live_view_of_hil_control_in_headless_chromium(tmp_path: Path, chromium:
             seen["running_after_picture"] = ctl.poll() is None
             ctl.send_signal(signal.SIGINT)
 
-        pair = run_pair(["part-a", "--set", "duration_s=200"], 0, "lockstep", MULTICAST_BUS, work,
+        pair = run_pair(["part-a", "--set", "duration_s=2000"], 0, "lockstep", MULTICAST_BUS, work,
                         controller_args=["--rerun", "serve", "--no-log"], while_running=shoot)
         seen["controller_rc"] = pair.controller_rc
         seen["controller_log"] = pair.controller_log
