@@ -50,8 +50,8 @@ def bits(a: Any) -> np.ndarray:
 
 
 @contextmanager
-def emulated_axis(open_bus: Callable[..., Any], *, case: int = 0, fault_at: int | None = None
-                  ) -> Iterator[dict[str, Any]]:
+def emulated_axis(open_bus: Callable[..., Any], *, case: int = 0, fault_at: int | None = None,
+                  keep_trace: bool = True) -> Iterator[dict[str, Any]]:
     """The emulator's loop in a thread; yields {'run': AxisRun} (filled in when it ends)."""
     t = open_bus()
     stop = StopFlag()
@@ -61,7 +61,8 @@ def emulated_axis(open_bus: Callable[..., Any], *, case: int = 0, fault_at: int 
     def body() -> None:
         out["run"] = run_axis(t, Emulation(SC.plant, SC.sensor, SC.period_s),
                               tuple(SC.cases[case].x0), cia402_params(SC.actuator),
-                              AxisParams(round(SC.period_s * 1e9), fault_at_sample=fault_at, lockstep=True),
+                              AxisParams(round(SC.period_s * 1e9), fault_at_sample=fault_at, lockstep=True,
+                                         keep_trace=keep_trace),
                               stop=stop, ready=ready.set)
 
     th = threading.Thread(target=body, daemon=True)
@@ -163,6 +164,22 @@ def test_scaling_and_its_errors() -> None:
 
 
 # ------------------------------------------------------------------------------ lockstep
+
+def test_an_untraced_axis_counts_its_samples_and_keeps_no_per_sample_list(virtual_bus: Any) -> None:
+    """keep_trace off (a soak's emulator: flat memory over an hour) keeps no trace; the run and
+    its sample count are the same."""
+    n = 300
+    with emulated_axis(virtual_bus, keep_trace=False) as emu:
+        t = virtual_bus()
+        run = cn.run_lockstep(t, make_controller(SC), cn.ControllerParams(
+            RunMode.LOCKSTEP, SC.period_s, n, 2_000_000_000), drive=cia_drive())
+        t.close()
+    ref = run_case(SC, SC.cases[0], make_controller(SC), steps=n)
+    er: AxisRun = emu["run"]
+    assert run.exit_code == 0 and er.axis is not None, run.reason
+    assert np.array_equal(bits(run.u), bits([d.u_n for d in ref.diagnostics]))
+    assert er.axis.samples == n and er.axis.trace.u == [] and er.axis.trace.x1 == []
+
 
 def test_lockstep_over_the_virtual_bus_is_bit_identical_to_sim(virtual_bus: Any) -> None:
     """The manager in the controller node's lockstep runner against the emulated axis; the

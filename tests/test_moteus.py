@@ -61,7 +61,7 @@ def _fast_switch() -> Iterator[None]:
 @contextmanager
 def emulated_servo(open_bus: Callable[..., Any], *, case: int = 0, lockstep: bool = True,
                    watchdog_ns: int = 1_000_000_000, fault_at: int | None = None,
-                   steps: int | None = None) -> Iterator[dict[str, Any]]:
+                   steps: int | None = None, keep_trace: bool = True) -> Iterator[dict[str, Any]]:
     """run_servo in a thread on an FD transport; yields {'run': ServoRun} (set when it ends)."""
     t = open_bus(fd=True, extended=True)
     stop = StopFlag()
@@ -73,7 +73,7 @@ def emulated_servo(open_bus: Callable[..., Any], *, case: int = 0, lockstep: boo
                                tuple(SC.cases[case].x0), SC.actuator,
                                ServoParams.of(SC.actuator, watchdog_ns),
                                ServoRunParams(PERIOD_NS, lockstep, steps=steps,
-                                              fault_at_sample=fault_at),
+                                              fault_at_sample=fault_at, keep_trace=keep_trace),
                                stop=stop, ready=ready.set)
 
     th = threading.Thread(target=body, daemon=True)
@@ -224,14 +224,25 @@ def test_the_link_quantises_as_the_wire() -> None:
 
 # ------------------------------------------------------------------------------ lockstep
 
-def _lockstep(virtual_bus: Any, case: int, n: int) -> tuple[Any, ServoRun]:
-    with emulated_servo(virtual_bus, case=case, steps=n) as emu:
+def _lockstep(virtual_bus: Any, case: int, n: int, keep_trace: bool = True) -> tuple[Any, ServoRun]:
+    with emulated_servo(virtual_bus, case=case, steps=n, keep_trace=keep_trace) as emu:
         t = virtual_bus(fd=True, extended=True)
         drive = controller_drive(SC.actuator, SC.period_s, 100, lockstep=True)
         run = cn.run_lockstep(t, make_controller(SC), cn.ControllerParams(
             RunMode.LOCKSTEP, SC.period_s, n, 2_000_000_000), drive=drive)
         t.close()
     return run, emu["run"]
+
+
+def test_an_untraced_servo_counts_its_samples_and_keeps_no_per_sample_list(virtual_bus: Any) -> None:
+    """keep_trace off (a soak's emulator: flat memory over an hour) keeps no trace; the run and
+    its sample count are the same."""
+    n = 300
+    run, er = _lockstep(virtual_bus, 0, n, keep_trace=False)
+    ref = run_case(SC, SC.cases[0], make_controller(SC), steps=n)
+    assert run.exit_code == 0 and er.reason == f"completed {n} samples", er.reason
+    assert np.array_equal(bits(run.u), bits([d.u_n for d in ref.diagnostics]))
+    assert er.samples == n and er.summary()["samples"] == n and er.trace.u == [] and er.trace.x1 == []
 
 
 def _assert_identical(run: Any, er: ServoRun, case: int, n: int) -> None:

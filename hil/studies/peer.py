@@ -86,13 +86,13 @@ def run_plant(tap: Tap, scenario: Any, args: argparse.Namespace, period_ns: int,
         from hil.drives import cia402_params
         from hil.drives.cia402.runners import AxisParams, run_axis
         return run_axis(tap, emulation, x0, cia402_params(scenario.actuator),
-                        AxisParams(period_ns), stop=stop).summary()
+                        AxisParams(period_ns, keep_trace=not args.no_trace), stop=stop).summary()
     if kind is ActuatorKind.MOTEUS:
         from hil.drives.moteus.runners import ServoRunParams, run_servo
         from hil.drives.moteus.servo import ServoParams
         return run_servo(tap, emulation, x0, scenario.actuator,
                          ServoParams.of(scenario.actuator, safety.watchdog_ns, safety.ramp_ns),
-                         ServoRunParams(period_ns, False), stop=stop).summary()
+                         ServoRunParams(period_ns, False, keep_trace=not args.no_trace), stop=stop).summary()
     from hil.nodes import plant as pn
     params = pn.EmulatorParams(RunMode.REALTIME, period_ns, None, safety, actuator=scenario.actuator,
                                keep_trace=not args.no_trace)

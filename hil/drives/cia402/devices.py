@@ -486,6 +486,8 @@ class EmulatedAxis:
         self.last_counter: int | None = None
         self.last_frames: list[tuple[int, bytes]] = []
         self.trace = AxisTrace([], [], [], [], [])
+        self.keep_trace = True          # off (a soak): samples counted, not kept
+        self.samples = 0                # periods advanced by a SYNC (free-run periods not counted)
         self.sync_repeats = 0
         self.sync_out_of_order = 0
         self.strict_sync = False        # lockstep: a SYNC advances only with the next counter
@@ -558,11 +560,14 @@ class EmulatedAxis:
             drive.on_sync(self.plant_ns)
             u = drive.force_n()
             ps = self.ps
-            self.trace.t_s.append(ps.t_s)
-            self.trace.x1.append(ps.x[0])
-            self.trace.x2.append(ps.x[1])
-            self.trace.y.append(self.y)
-            self.trace.u.append(u)
+            self.samples += 1
+            if self.keep_trace:
+                tr = self.trace
+                tr.t_s.append(ps.t_s)
+                tr.x1.append(ps.x[0])
+                tr.x2.append(ps.x[1])
+                tr.y.append(self.y)
+                tr.u.append(u)
             self._move_cart(u)
             self.ps = self.emulation.advance(ps, u)
         else:

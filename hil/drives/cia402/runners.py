@@ -52,6 +52,7 @@ class AxisParams:
     fault_at_sample: int | None = None     # inject a drive fault (0x2310) at this sample
     steps: int | None = None               # end this many samples (+ a grace) after the start
     lockstep: bool = False                 # only the next SYNC counter advances the plant
+    keep_trace: bool = True                # the per-sample trace (off for a soak: flat memory)
 
     def __post_init__(self) -> None:
         if self.period_ns <= 0:
@@ -92,7 +93,7 @@ class AxisRun:
             dr = a.drive
             consumer_ns = dr.consumer_time_ns()
             d.update({
-                "samples": len(a.trace.u), "syncs": a.syncs, "sync_repeats": a.sync_repeats,
+                "samples": a.samples, "syncs": a.syncs, "sync_repeats": a.sync_repeats,
                 "syncs_out_of_order": a.sync_out_of_order, "invalid_samples": a.invalid_samples,
                 "drive_state": dr.state.name, "statusword": f"0x{dr.statusword:04X}",
                 "error_code": f"0x{dr.error_code:04X}", "transitions": dr.transitions,
@@ -173,6 +174,7 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
     import canopen
     net = canopen.Network(cast(Any, _SendsThrough(getattr(transport, "bus", None), send)))
     axis = EmulatedAxis(send, emulation, x0, cia, network=net)
+    axis.keep_trace = params.keep_trace
     axis.strict_sync = params.lockstep
     run.axis = axis
     drive = axis.drive
@@ -213,7 +215,7 @@ def run_axis(transport: FrameTransport, emulation: Emulation, x0: tuple[float, f
                               f"{drive.state.name}")
                 break
             was_operational = was_operational or operational
-            if params.steps is not None and len(axis.trace.u) >= params.steps:
+            if params.steps is not None and axis.samples >= params.steps:
                 if steps_done is None:   # still answer the manager's bring-down for a while
                     steps_done = now
                 elif now - steps_done >= STEPS_GRACE_NS:

@@ -57,6 +57,7 @@ class ServoRunParams:
     steps: int | None = None                 # end after this many samples (see the docstring)
     start_timeout_ns: int | None = None
     fault_at_sample: int | None = None       # the servo faults (33, motor driver) at this sample
+    keep_trace: bool = True                  # the per-sample trace (off for a soak: flat memory)
 
     def __post_init__(self) -> None:
         if self.period_ns <= 0:
@@ -81,6 +82,7 @@ class ServoRun:
     exit_code: int = 0
     servo: MoteusServo | None = None
     trace: Trace = field(default_factory=Trace)
+    samples: int = 0
     transport: dict[str, Any] = field(default_factory=dict)
     skipped_ticks: int = 0          # realtime: plant periods skipped after an overrun
     invalid_samples: int = 0        # samples the sensor gave no value for (replied as NaN, as
@@ -89,7 +91,7 @@ class ServoRun:
 
     def summary(self) -> dict[str, Any]:
         d: dict[str, Any] = {"node": "emulator", "actuator": "moteus", "bus": self.bus,
-                             "reason": self.reason, "samples": len(self.trace.u),
+                             "reason": self.reason, "samples": self.samples,
                              "skipped_ticks": self.skipped_ticks, "invalid_samples": self.invalid_samples,
                              "transport": self.transport}
         s = self.servo
@@ -135,6 +137,7 @@ def run_servo(transport: FrameTransport, emulation: Emulation, x0: tuple[float, 
     servo = MoteusServo(servo_params)
     run.servo = servo
     tr = run.trace
+    keep = params.keep_trace
     now_ns = clock.now_ns
     period = params.period_ns
     dt = period * 1e-9
@@ -155,12 +158,14 @@ def run_servo(transport: FrameTransport, emulation: Emulation, x0: tuple[float, 
         u = config.force_n(servo.applied_torque(k * period))
         x = ps.x
         ps = emulation.advance(ps, u)
-        tr.t_s.append(k * dt)
-        tr.x1.append(float(x[0]))
-        tr.x2.append(float(x[1]))
-        tr.y.append(meas)
-        tr.u.append(emulation.applied_n)
+        if keep:
+            tr.t_s.append(k * dt)
+            tr.x1.append(float(x[0]))
+            tr.x2.append(float(x[1]))
+            tr.y.append(meas)
+            tr.u.append(emulation.applied_n)
         k += 1
+        run.samples = k
         ps, meas = emulation.sample(ps)
         servo.angle_rad = meas
         if not math.isfinite(meas):
