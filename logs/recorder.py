@@ -71,6 +71,8 @@ DEFAULT_CHUNK_SECONDS = 1.0
 _POLL_S = 0.004               # writer-thread sleep when the queue is empty
 _BATCH = 16                   # items per writer-thread burst (the GIL is released between bursts)
 _WAKE_ITEMS = 32              # real time: a parked writer is woken when this many items wait
+_CLOCK_EVERY = 4              # real time: items of a burst between two reads of the clock (one is
+                              # a system call of ~9 us in the guest, more than an item's writing)
 _GUARD_NS = 200_000           # real time: the writer stops this long before the loop's next slot
 _CHUNK_SLACK = 64 * 1024      # chunk buffer beyond chunk_bytes: the message that crosses it
 _BEHIND_SLEEP_S = 0.0005      # real time, the loop far behind: the writer's pause between bursts
@@ -276,6 +278,7 @@ class Recorder:
         self._idle_until: int | None = None   # monotonic ns; None: not paced (a simulation)
         self._parked = False
         self._mid_chunk = False   # the writer waits out the loop's busy part between two slices of a chunk
+        self._backlog = False     # the writer parked with items left (its window shut): the next cycle wakes it
         self._go = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"hil-recorder:{self.path.name}", daemon=True)
         self._thread.start()
@@ -286,8 +289,10 @@ class Recorder:
     def cycle(self, record: CycleRecord) -> None:
         """Queue one CycleRecord; never blocks with on_full='drop' (a full queue counts a drop).
         A real-time cycle (a scheduled time) opens the writer's window until shortly before the
-        next slot, and wakes a parked writer when items have gathered (at once when it waits in the
-        middle of a chunk's compression)."""
+        next slot, and wakes a parked writer when items have gathered, or at once when it waits in
+        the middle of a chunk's compression or parked with items left when the last window shut
+        (else a writer whose window is shorter than a wake's worth of items used one window in
+        several: in the guest's soak it fell behind the loop and its log dropped 30-60 %)."""
         if len(self._q) < self._qmax:
             self._q.append(record)
         elif self._block and not self._closed:
@@ -298,7 +303,7 @@ class Recorder:
         due = record[1][0]
         if due:
             self._idle_until = due + self._period_ns - self._guard_ns
-            if self._parked and (self._mid_chunk or len(self._q) >= _WAKE_ITEMS):
+            if self._parked and (self._mid_chunk or self._backlog or len(self._q) >= _WAKE_ITEMS):
                 self._parked = False
                 self._go.set()
 
@@ -403,13 +408,15 @@ class Recorder:
                         self._failed(e)
                         failed = True
                     chunk_t0 = None
+                self._backlog = bool(q)
                 self._park()
+                self._backlog = False
                 continue
             hw = len(q)
             if hw > self._high_water:
                 self._high_water = hw
-            for _ in range(_BATCH):
-                if not q or not may_write():
+            for i in range(_BATCH):
+                if not q or (i % _CLOCK_EVERY == 0 and not may_write()):
                     break
                 item = q.popleft()
                 if failed:

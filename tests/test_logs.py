@@ -651,6 +651,38 @@ def test_the_writer_waits_out_the_loops_busy_part_between_slices_of_a_chunk(tmp_
         rec.close()
 
 
+def test_a_writer_parked_with_items_left_is_woken_by_the_next_cycle(tmp_path, records):
+    """The writer parks when the loop's busy part starts; with items still queued (fewer than a
+    wake's worth) the next recorded cycle wakes it, so every idle window is used (before, it waited
+    for 32 items: with short windows it used one in several and fell behind). A 10 s period keeps
+    the clock reads far from the edges."""
+    from controller.model_file import load_model, model_to_dict
+    from hil.cycle import CycleTiming
+    from logs.recorder import _WAKE_ITEMS, Recorder
+
+    period = 10_000_000_000
+    rec = Recorder(tmp_path / "rt.mcap", config_doc={"name": "t"}, model_doc=model_to_dict(load_model(None)),
+                   controller_kind="afwnc", n_theta_f=N_F, n_theta_g=N_G, period_s=period / 1e9)
+    r = records[0]
+
+    def at(scheduled_ns: int) -> CycleRecord:
+        return r._replace(timing=CycleTiming(scheduled_ns, scheduled_ns, scheduled_ns, scheduled_ns, 0, False))
+
+    try:
+        rec.cycle(at(time.monotonic_ns() - period + 100_000))    # the busy part: the writer parks
+        deadline = time.monotonic() + 30
+        while not (rec._parked and rec._backlog) and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert rec._parked and rec._backlog and len(rec._q) == 1 < _WAKE_ITEMS
+        rec.cycle(at(time.monotonic_ns()))                        # the next cycle: an idle window
+        assert not rec._parked, "a writer with items left was not woken"
+        while rec.stats().cycles_written < 2 and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert rec.stats().cycles_written == 2
+    finally:
+        rec.close()
+
+
 def test_writer_keeps_out_of_the_real_time_loops_busy_part(tmp_path, records):
     """In real time the writer thread works from a recorded cycle until shortly before the next
     slot, not while the loop runs its cycle (it would hold the GIL the loop needs on its wake);
