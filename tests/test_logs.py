@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -604,6 +605,20 @@ def test_the_mcap_writer_reuses_its_chunk_buffer_and_the_python_reader_reads_eve
         assert zstandard.frame_content_size(comp) == ci.uncompressed_size
 
 
+def _paced_recorder(tmp_path: Path, record: CycleRecord, period_ns: int) -> tuple[Any, Any]:
+    """A real-time Recorder of period_ns, and at(t): the record as a cycle scheduled at t."""
+    from controller.model_file import load_model, model_to_dict
+    from hil.cycle import CycleTiming
+    from logs.recorder import Recorder
+
+    rec = Recorder(tmp_path / "rt.mcap", config_doc={"name": "t"}, model_doc=model_to_dict(load_model(None)),
+                   controller_kind="afwnc", n_theta_f=N_F, n_theta_g=N_G, period_s=period_ns / 1e9)
+
+    def at(scheduled_ns: int) -> CycleRecord:
+        return record._replace(timing=CycleTiming(scheduled_ns, scheduled_ns, scheduled_ns, scheduled_ns, 0, False))
+    return rec, at
+
+
 def test_the_writer_waits_out_the_loops_busy_part_between_slices_of_a_chunk(tmp_path, records):
     """Between two slices of a chunk's compression the writer, in the real-time loop's busy part,
     waits until the loop records its next cycle (a thread that wakes then takes the GIL from the
@@ -611,17 +626,8 @@ def test_the_writer_waits_out_the_loops_busy_part_between_slices_of_a_chunk(tmp_
     clock reads far from the edges."""
     import threading
 
-    from controller.model_file import load_model, model_to_dict
-    from hil.cycle import CycleTiming
-    from logs.recorder import Recorder
-
     period = 10_000_000_000
-    rec = Recorder(tmp_path / "rt.mcap", config_doc={"name": "t"}, model_doc=model_to_dict(load_model(None)),
-                   controller_kind="afwnc", n_theta_f=N_F, n_theta_g=N_G, period_s=period / 1e9)
-    r = records[0]
-
-    def at(scheduled_ns: int) -> CycleRecord:
-        return r._replace(timing=CycleTiming(scheduled_ns, scheduled_ns, scheduled_ns, scheduled_ns, 0, False))
+    rec, at = _paced_recorder(tmp_path, records[0], period)
 
     def pause_in_thread() -> threading.Thread:
         th = threading.Thread(target=rec._pause, kwargs={"park": True})
@@ -656,18 +662,10 @@ def test_a_writer_parked_with_items_left_is_woken_by_the_next_cycle(tmp_path, re
     wake's worth) the next recorded cycle wakes it, so every idle window is used (before, it waited
     for 32 items: with short windows it used one in several and fell behind). A 10 s period keeps
     the clock reads far from the edges."""
-    from controller.model_file import load_model, model_to_dict
-    from hil.cycle import CycleTiming
-    from logs.recorder import _WAKE_ITEMS, Recorder
+    from logs.recorder import _WAKE_ITEMS
 
     period = 10_000_000_000
-    rec = Recorder(tmp_path / "rt.mcap", config_doc={"name": "t"}, model_doc=model_to_dict(load_model(None)),
-                   controller_kind="afwnc", n_theta_f=N_F, n_theta_g=N_G, period_s=period / 1e9)
-    r = records[0]
-
-    def at(scheduled_ns: int) -> CycleRecord:
-        return r._replace(timing=CycleTiming(scheduled_ns, scheduled_ns, scheduled_ns, scheduled_ns, 0, False))
-
+    rec, at = _paced_recorder(tmp_path, records[0], period)
     try:
         rec.cycle(at(time.monotonic_ns() - period + 100_000))    # the busy part: the writer parks
         deadline = time.monotonic() + 30
@@ -688,20 +686,9 @@ def test_writer_keeps_out_of_the_real_time_loops_busy_part(tmp_path, records):
     slot, not while the loop runs its cycle (it would hold the GIL the loop needs on its wake);
     a loop that records no cycle for two periods (holding, far behind) no longer keeps it
     out, and closing drains everything. A 1 s period keeps the clock reads far from the edges."""
-    from controller.model_file import load_model, model_to_dict
-    from hil.cycle import CycleTiming
-    from logs.recorder import Recorder
-
-    rec = Recorder(tmp_path / "rt.mcap", config_doc={"name": "t"}, model_doc=model_to_dict(load_model(None)),
-                   controller_kind="afwnc", n_theta_f=N_F, n_theta_g=N_G, period_s=1.0)
+    rec, at = _paced_recorder(tmp_path, records[0], 1_000_000_000)
     try:
-        r = records[0]
         assert rec._may_write()                       # nothing recorded yet: not paced
-
-        def at(scheduled_ns: int) -> CycleRecord:
-            return r._replace(timing=CycleTiming(scheduled_ns, scheduled_ns, scheduled_ns,
-                                                 scheduled_ns, 0, False))
-
         now = time.monotonic_ns()
         rec.cycle(at(now))                            # a cycle just ran: idle until ~now + 1 s
         assert rec._may_write()
