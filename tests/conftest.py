@@ -107,6 +107,14 @@ class GuestRun:
                 return
             thread.join(1.0)
 
+    def stop(self) -> None:
+        """A session that ends before its stand-ins ran (-x, an error): stop the background guest
+        (SIGTERM: vcan-guest stops the UML process tree), so none outlives the run."""
+        thread, proc = getattr(self, "_thread", None), getattr(self, "_proc", None)
+        if thread is not None and thread.is_alive() and proc is not None and proc.poll() is None:
+            proc.terminate()
+            thread.join(120)
+
     def run(self, nodeids: list[str], say: Callable[[str], None] = lambda line: None,
             environ: dict[str, str] | None = None) -> None:
         """Run nodeids in one guest session; say(line) gets its progress (start, tests done)."""
@@ -148,8 +156,9 @@ class GuestRun:
             tick.start()
             try:
                 with open(log, "wb") as out:
-                    rc = subprocess.run(argv, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
-                                        stdin=subprocess.DEVNULL, check=False).returncode
+                    self._proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
+                                                  stdin=subprocess.DEVNULL)
+                    rc = self._proc.wait()
             finally:
                 stop.set()
                 tick.join()
@@ -266,6 +275,10 @@ def pytest_collection_finish(session: pytest.Session) -> None:
         if tr is not None and session.config.option.verbose >= -1:
             tr.write_line(f"vcan: {len(ids)} vcan tests run in a User-Mode-Linux guest in the background; "
                           "their results come last")
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    _GUEST.stop()
 
 
 def pytest_terminal_summary(terminalreporter: Any) -> None:
