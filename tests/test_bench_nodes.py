@@ -261,6 +261,12 @@ def test_implausible_sensor_jumps_and_gaps_are_rejected() -> None:
     assert sensor(0.140, 110) is None               # 6 samples on: more than max_gap_samples
     assert sensor(0.140, 103) is None               # before the last one
     assert drive.rejects == {"IMPLAUSIBLE": 3}
+    # after a gap too long to judge the stream goes on from the frame that ended it (not used)
+    assert sensor(0.141, 111) is not None and sensor(0.142, 112) is not None
+    assert sensor(0.300, 113) is None               # still judged: a jump is rejected
+    assert sensor(0.143, 105) is None               # an old frame does not become the reference
+    assert sensor(0.143, 114) is not None
+    assert drive.rejects == {"IMPLAUSIBLE": 5}
 
 
 def test_rxcheck_streams_are_independent() -> None:

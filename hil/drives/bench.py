@@ -169,7 +169,8 @@ class BenchDrive:
         self.rejects = self.rx.rejects
         self.tx = TxSeq()
         self.clamped: Counter[str] = Counter()
-        self.sensor: Sensor | None = None     # newest valid SENSOR
+        self.sensor: Sensor | None = None     # the reference of the plausibility check: the newest
+                                              # valid SENSOR, or one after a gap too long to judge
         self.last_truth: Truth | None = None
         self.plant_status: Heartbeat | None = None
         self.peer_heartbeat_ns: int | None = None
@@ -194,6 +195,11 @@ class BenchDrive:
                 d = (frame.sample - last.sample) & 0xFFFF
                 if d >= len(self.max_step) or abs(frame.angle_rad - last.angle_rad) > self.max_step[d]:
                     self.rx.reject(IMPLAUSIBLE)
+                    if len(self.max_step) <= d < 0x8000:
+                        # further on than the check can judge (a plant that ran on while this node
+                        # was held up): not used, but the next one is judged against it (else every
+                        # later SENSOR was rejected against the old one, up to a sensor timeout)
+                        self.sensor = frame
                     return None
             self.sensor = frame
             return Measurement(frame.sample, frame.angle_rad, None, None, rx.stamp_ns, rx.rx_ns)
