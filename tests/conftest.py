@@ -258,8 +258,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             # `make test-fast` (-m "not slow") leaves the guest out; with vcan0 they run there
             items[i].add_marker(pytest.mark.slow)
     # the stand-ins last, while the guest session runs the host tests do (pytest_collection_finish);
-    # after them the tests that boot a guest of their own (two at once would time each other)
-    items.sort(key=lambda it: 2 if "guest_to_itself" in getattr(it, "fixturenames", ())
+    # after them the tests that need the machine without it (AFTER_GUEST)
+    items.sort(key=lambda it: 2 if AFTER_GUEST & set(getattr(it, "fixturenames", ()))
                else isinstance(it, VcanGuestItem))
 
 
@@ -323,6 +323,13 @@ def _work_in_a_tmp_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Pat
         os.chdir(old)
 
 
+# Tests that run after the vcan guest session, which they wait for: those that boot a guest of
+# their own (two at once would time each other) and those driving headless Chromium (beside the
+# guest on a 2-core machine it was starved: a CDP call unanswered for 60 s, a picture taken after
+# the run it was of had ended).
+AFTER_GUEST = frozenset({"guest_to_itself", "chromium"})
+
+
 @pytest.fixture
 def guest_to_itself() -> None:
     """For a test that boots a guest of its own: wait until the vcan tests' guest session ended."""
@@ -332,7 +339,9 @@ def guest_to_itself() -> None:
 @pytest.fixture
 def chromium() -> str:
     """Headless Chromium's binary (logs.browser); else skip, or fail with HIL_REQUIRE_TOOLS=1
-    (set by .ci/run, where `make test` installs it as root: make view-tools)."""
+    (set by .ci/run, where `make test` installs it as root: make view-tools). Waits for the vcan
+    guest session to end (AFTER_GUEST)."""
+    _GUEST.wait(lambda line: None)
     from logs.browser import chromium_binary
     binary = chromium_binary()
     if binary is None:
