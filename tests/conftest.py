@@ -13,7 +13,7 @@ vcan tests (marker ``vcan``) need SocketCAN's vcan0:
   test, each reported under its own name, for the price of one guest boot, beside the host
   tests (an xdist worker boots it at its first stand-in instead). The guest is pinned to one
   host CPU and runs at nice -20 there (see hil.guest.priority_prefix), so a CPU hog on every
-  core, the host tests included, cannot starve its real-time loops.
+  core cannot starve its real-time loops; while it runs the host tests keep off that CPU.
 * when the guest cannot run (it could not boot, or timed out), the vcan tests are skipped
   with the reason — or fail when HIL_REQUIRE_VCAN=1 (set by .ci/run): missing vcan is then
   a failure, not a skip. HIL_VCAN_GUEST=0 turns the guest off (vcan tests skip or fail).
@@ -92,6 +92,24 @@ class GuestRun:
         self._thread = threading.Thread(target=self.run, args=(nodeids, self._lines.append, dict(os.environ)),
                                         name="vcan-guest", daemon=True)
         self._thread.start()
+        self._fence()
+
+    def _fence(self) -> None:
+        """While the guest runs, the host tests (this thread and all it starts) keep off its CPU
+        (vcan-guest's HIL_UML_CPU: auto = the last one): beside it, host tests at SCHED_FIFO or just
+        busy stalled its real-time pairs (an emulator tick 102 ms late tripped a 100 ms watchdog)."""
+        self._affinity: set[int] | None = None
+        want = os.environ.get("HIL_UML_CPU", "auto")
+        cpus = os.sched_getaffinity(0)
+        guest = max(cpus) if want == "auto" else int(want) if want.isdigit() else None
+        if guest is not None and cpus - {guest}:
+            self._affinity = cpus
+            os.sched_setaffinity(0, cpus - {guest})
+
+    def _unfence(self) -> None:
+        if getattr(self, "_affinity", None):
+            os.sched_setaffinity(0, self._affinity)    # type: ignore[arg-type]
+            self._affinity = None
 
     def wait(self, say: Callable[[str], None]) -> None:
         """Until the background session ends; its progress lines go to say() meanwhile."""
@@ -104,6 +122,7 @@ class GuestRun:
                 if not (_TICK in line and any(_TICK in later for later in backlog[i + 1:])):
                     say(line)
             if not alive:
+                self._unfence()
                 return
             thread.join(1.0)
 
@@ -114,6 +133,7 @@ class GuestRun:
         if thread is not None and thread.is_alive() and proc is not None and proc.poll() is None:
             proc.terminate()
             thread.join(120)
+        self._unfence()
 
     def run(self, nodeids: list[str], say: Callable[[str], None] = lambda line: None,
             environ: dict[str, str] | None = None) -> None:
