@@ -344,16 +344,22 @@ def _work_in_a_tmp_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Pat
 
 
 # Tests that run after the vcan guest session, which they wait for: those that boot a guest of
-# their own (two at once would time each other) and those driving headless Chromium (beside the
+# their own (two at once would time each other), those driving headless Chromium (beside the
 # guest on a 2-core machine it was starved: a CDP call unanswered for 60 s, a picture taken after
-# the run it was of had ended).
-AFTER_GUEST = frozenset({"guest_to_itself", "chromium"})
+# the run it was of had ended) and those that need every CPU (the host tests keep off the
+# guest's while it runs).
+AFTER_GUEST = frozenset({"guest_to_itself", "chromium", "whole_machine"})
 
 
 @pytest.fixture
-def guest_to_itself() -> None:
-    """For a test that boots a guest of its own: wait until the vcan tests' guest session ended."""
+def whole_machine() -> None:
+    """Wait until the vcan tests' guest session ended: every CPU is this test's again."""
     _GUEST.wait(lambda line: None)
+
+
+@pytest.fixture
+def guest_to_itself(whole_machine: None) -> None:
+    """For a test that boots a guest of its own: the vcan tests' guest session has ended."""
 
 
 @pytest.fixture

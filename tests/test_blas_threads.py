@@ -30,8 +30,10 @@ def test_importing_hil_first_leaves_numpy_one_thread() -> None:
     assert threads("hil") == 1
 
 
-@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="OpenBLAS starts no thread on one CPU")
+@pytest.mark.usefixtures("whole_machine")      # after the vcan guest: every CPU (conftest.py)
 def test_without_hil_or_with_an_override_blas_starts_threads() -> None:
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("OpenBLAS starts no thread on one CPU")
     assert threads("numpy") > 1                        # the default this module guards against
     assert threads("hil", OPENBLAS_NUM_THREADS="2") > 1  # the user's setting wins
 
