@@ -30,6 +30,7 @@ import contextlib
 import json
 import os
 import signal
+import subprocess
 import sys
 import tempfile
 import threading
@@ -83,11 +84,14 @@ class GuestRun:
         self.output = ""
         self.seconds = 0.0
         self.priority = ""
+        self._thread: threading.Thread | None = None     # the background session (start)
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._lines: list[str] = []                        # its progress lines, not said yet
+        self._affinity: set[int] | None = None             # this thread's CPUs before _fence
 
     def start(self, nodeids: list[str]) -> None:
         """Run nodeids in one guest session in the background; wait() collects the outcome."""
         self.done = True
-        self._lines: list[str] = []
         # the environment as it is now: the host tests that run meanwhile may change os.environ
         self._thread = threading.Thread(target=self.run, args=(nodeids, self._lines.append, dict(os.environ)),
                                         name="vcan-guest", daemon=True)
@@ -98,7 +102,6 @@ class GuestRun:
         """While the guest runs, the host tests (this thread and all it starts) keep off its CPU
         (vcan-guest's HIL_UML_CPU: auto = the last one): beside it, host tests at SCHED_FIFO or just
         busy stalled its real-time pairs (an emulator tick 102 ms late tripped a 100 ms watchdog)."""
-        self._affinity: set[int] | None = None
         want = os.environ.get("HIL_UML_CPU", "auto")
         cpus = os.sched_getaffinity(0)
         guest = max(cpus) if want == "auto" else int(want) if want.isdigit() else None
@@ -107,29 +110,27 @@ class GuestRun:
             os.sched_setaffinity(0, cpus - {guest})
 
     def _unfence(self) -> None:
-        if getattr(self, "_affinity", None):
-            os.sched_setaffinity(0, self._affinity)    # type: ignore[arg-type]
+        if self._affinity is not None:
+            os.sched_setaffinity(0, self._affinity)
             self._affinity = None
 
     def wait(self, say: Callable[[str], None]) -> None:
         """Until the background session ends; its progress lines go to say() meanwhile."""
-        thread = getattr(self, "_thread", None)
         while True:
-            alive = thread is not None and thread.is_alive()
-            lines = getattr(self, "_lines", [])
-            backlog, lines[:] = lines[:], []
+            alive = self._thread is not None and self._thread.is_alive()
+            backlog, self._lines[:] = self._lines[:], []
             for i, line in enumerate(backlog):     # of a backlog's progress lines, the newest
                 if not (_TICK in line and any(_TICK in later for later in backlog[i + 1:])):
                     say(line)
             if not alive:
                 self._unfence()
                 return
-            thread.join(1.0)
+            self._thread.join(1.0)    # type: ignore[union-attr]
 
     def stop(self) -> None:
         """A session that ends before its stand-ins ran (-x, an error): stop the background guest
         (SIGTERM: vcan-guest stops the UML process tree), so none outlives the run."""
-        thread, proc = getattr(self, "_thread", None), getattr(self, "_proc", None)
+        thread, proc = self._thread, self._proc
         if thread is not None and thread.is_alive() and proc is not None and proc.poll() is None:
             proc.terminate()
             thread.join(120)
@@ -157,7 +158,6 @@ class GuestRun:
                     "-p", "no:cacheprovider", "-o", "addopts=", "--rootdir", str(ROOT),
                     *nodeids]
             t0 = time.perf_counter()
-            import subprocess
             cache = Path(env.get("HIL_CACHE") or Path.home() / ".cache" / "hil") / "uml" / "ready"
             say(f"vcan: booting the User-Mode-Linux guest for {len(nodeids)} vcan tests ({self.priority})"
                 + ("" if cache.exists() else "; first run: downloading about 38 MB (user-mode-linux, libc6) "
@@ -278,8 +278,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             # `make test-fast` (-m "not slow") leaves the guest out; with vcan0 they run there
             items[i].add_marker(pytest.mark.slow)
     # the stand-ins last, while the guest session runs the host tests do (pytest_collection_finish);
-    # after them the tests that need the machine without it (AFTER_GUEST)
-    items.sort(key=lambda it: 2 if AFTER_GUEST & set(getattr(it, "fixturenames", ()))
+    # after them the tests that need the machine without it (fixture whole_machine)
+    items.sort(key=lambda it: 2 if "whole_machine" in getattr(it, "fixturenames", ())
                else isinstance(it, VcanGuestItem))
 
 
@@ -343,31 +343,22 @@ def _work_in_a_tmp_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Pat
         os.chdir(old)
 
 
-# Tests that run after the vcan guest session, which they wait for: those that boot a guest of
-# their own (two at once would time each other), those driving headless Chromium (beside the
-# guest on a 2-core machine it was starved: a CDP call unanswered for 60 s, a picture taken after
-# the run it was of had ended) and those that need every CPU (the host tests keep off the
-# guest's while it runs).
-AFTER_GUEST = frozenset({"guest_to_itself", "chromium", "whole_machine"})
-
-
 @pytest.fixture
 def whole_machine() -> None:
-    """Wait until the vcan tests' guest session ended: every CPU is this test's again."""
+    """Wait until the vcan tests' guest session ended: every CPU is this test's again. Tests that
+    use it (directly or through a fixture) run after that session: those that boot a guest of
+    their own (two at once would time each other), those driving headless Chromium (beside the
+    guest on a 2-core machine it was starved: a CDP call unanswered for 60 s, a picture taken
+    after the run it was of had ended) and those that need every CPU (the host tests keep off
+    the guest's while it runs)."""
     _GUEST.wait(lambda line: None)
 
 
 @pytest.fixture
-def guest_to_itself(whole_machine: None) -> None:
-    """For a test that boots a guest of its own: the vcan tests' guest session has ended."""
-
-
-@pytest.fixture
-def chromium() -> str:
+def chromium(whole_machine: None) -> str:
     """Headless Chromium's binary (logs.browser); else skip, or fail with HIL_REQUIRE_TOOLS=1
-    (set by .ci/run, where `make test` installs it as root: make view-tools). Waits for the vcan
-    guest session to end (AFTER_GUEST)."""
-    _GUEST.wait(lambda line: None)
+    (set by .ci/run, where `make test` installs it as root: make view-tools). After the vcan
+    guest session (whole_machine)."""
     from logs.browser import chromium_binary
     binary = chromium_binary()
     if binary is None:

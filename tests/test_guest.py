@@ -84,7 +84,7 @@ def test_a_bad_seccomp_setting_is_refused_before_anything_runs() -> None:
 
 
 @guest_only
-@pytest.mark.usefixtures("guest_to_itself")
+@pytest.mark.usefixtures("whole_machine")   # not beside the vcan guest session
 def test_guest_send_receive_and_status() -> None:
     proc = subprocess.run(
         [str(script_path()), sys.executable, "-c", SEND_RECEIVE],
@@ -115,7 +115,7 @@ boots_guest = pytest.mark.skipif(
 
 @pytest.mark.slow
 @boots_guest
-@pytest.mark.usefixtures("guest_to_itself")
+@pytest.mark.usefixtures("whole_machine")   # not beside the vcan guest session
 def test_a_venv_under_tmp_is_visible_in_the_guest(request: pytest.FixtureRequest) -> None:
     """The guest mounts a fresh tmpfs on /tmp; a venv there must still run (issue 15, item 5)."""
     import venv
@@ -135,7 +135,7 @@ def test_a_venv_under_tmp_is_visible_in_the_guest(request: pytest.FixtureRequest
 
 
 @guest_only
-@pytest.mark.usefixtures("guest_to_itself")
+@pytest.mark.usefixtures("whole_machine")   # not beside the vcan guest session
 def test_run_in_guest_env_and_status() -> None:
     env = dict(os.environ, HIL_GUEST_TEST_VALUE="42")
     code = "import os, sys; sys.exit(0 if os.environ.get('HIL_GUEST_TEST_VALUE') == '42' else 7)"
